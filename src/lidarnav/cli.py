@@ -1,0 +1,38 @@
+"""The `lidarnav` command. Each sub-command lives beside the code it drives and registers here."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# (module, function): each function takes the sub-parsers object and adds its own parser, whose
+# `func` default runs it. Imported lazily so that `lidarnav --help` stays fast and a missing
+# optional dependency only breaks its own sub-command.
+COMMANDS = [
+    ("lidarnav.commands", "add_info"),
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from lidarnav import __version__
+
+    parser = argparse.ArgumentParser(prog="lidarnav", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"lidarnav {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module, name in COMMANDS:
+        getattr(importlib.import_module(module), name)(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
