@@ -1,0 +1,130 @@
+"""Hybrid Evidential Fusion, the paper's Algorithm 1: fuse the controls predicted for one place.
+
+Each frame the policy predicts controls x_k for the places k lookahead spacings ahead of the
+car. Predictions are stored by travelled distance d, binned at the lookahead spacing, so the
+control for the current bin b can draw on every earlier prediction that aimed at it:
+X(b) = {x_0(b), x_1(b - 1), x_2(b - 2), ..., x_{K-1}(b - K + 1)}, x_k(b') being the k-th output
+of the latest frame in bin b'. Fusion modes:
+  none        x_0(b), the instantaneous control;
+  uniform     the plain mean of X(b);
+  evidential  the inverse-variance weighted mean sum(lambda_j x_j) / sum(lambda_j),
+              lambda_j = 1 / Var_j.
+The paper's pseudo-code normalises the confidences lambda_j to sum to one and then divides the
+weighted sum by the count |X(b)| once more; that is the weighted mean shrunk by 1 / |X(b)|, not a
+weighted mean, so we implement the weighted mean itself.
+
+Var is the NIG's epistemic variance beta / (nu (alpha - 1)) (the paper's choice) or the
+Student-t predictive variance (option `variance`). Bins the car skips (more than one bin per
+frame) simply contribute nothing; after a reset (or at start-up) X(b) holds only what was
+predicted since.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from lidarnav.models.evidential import epistemic_var, predictive_var
+
+FusionMode = Literal["none", "uniform", "evidential"]
+VarianceKind = Literal["epistemic", "predictive"]
+_VARIANCES = {"epistemic": epistemic_var, "predictive": predictive_var}
+
+
+@dataclass(frozen=True)
+class Fused:
+    """The fused control for the current place.
+
+    control: curvature (1/m); variance: that of the fused estimate under the chosen mode
+    (1 / sum(lambda) for evidential, mean Var / n for uniform, Var of x_0 for none; NaN without
+    variances); n: how many predictions were fused.
+    """
+
+    control: float
+    variance: float
+    n: int
+
+
+class EvidentialFusion:
+    """The buffer of past predictions keyed by distance bin, and the fusion over it."""
+
+    def __init__(self, lookaheads: int, spacing: float = 1.0, mode: FusionMode = "evidential",
+                 variance: VarianceKind = "epistemic", min_variance: float = 1e-12) -> None:
+        if lookaheads < 1 or not spacing > 0:
+            raise ValueError(f"need lookaheads >= 1 and spacing > 0, got {lookaheads}, {spacing}")
+        if mode not in ("none", "uniform", "evidential"):
+            raise ValueError(f"unknown fusion mode {mode!r}")
+        if variance not in _VARIANCES:
+            raise ValueError(f"unknown variance {variance!r}; choose from {sorted(_VARIANCES)}")
+        self.lookaheads = lookaheads
+        self.spacing = spacing
+        self.mode = mode
+        self.variance = variance
+        self.min_variance = min_variance  # keeps lambda finite for a (numerically) certain head
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all predictions (start-up, or after the safety driver took over)."""
+        self._store: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._last_bin: int | None = None
+
+    def bin_of(self, d: float) -> int:
+        """The distance bin of travelled distance d (metres)."""
+        return math.floor(d / self.spacing + 0.5)
+
+    def update(self, d: float, x: np.ndarray, nig: tuple[np.ndarray, ...] | None = None) -> Fused:
+        """Store this frame's predictions at distance d and return the fused control for d.
+
+        x: the K controls; nig: (gamma, nu, alpha, beta), each of K values, or None for a
+        deterministic policy (then only "none" and "uniform" apply).
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.lookaheads,):
+            raise ValueError(f"expected {self.lookaheads} controls, got shape {x.shape}")
+        if not np.isfinite(x).all() or not math.isfinite(d):
+            raise ValueError("non-finite control or distance")
+        if nig is None:
+            if self.mode == "evidential":
+                raise ValueError("evidential fusion needs the NIG outputs")
+            var = np.full(self.lookaheads, np.nan)
+        else:
+            _, nu, alpha, beta = (np.asarray(a, dtype=np.float64) for a in nig)
+            if not nu.shape == alpha.shape == beta.shape == x.shape:
+                raise ValueError("NIG parameters must have one value per lookahead")
+            with np.errstate(divide="ignore", invalid="ignore"):
+                var = _VARIANCES[self.variance](nu, alpha, beta)
+            if np.isnan(var).any() or (var < 0).any():
+                raise ValueError("NIG parameters give no valid variance (need nu, beta > 0, alpha > 1)")
+        b = self.bin_of(d)
+        if self._last_bin is not None and b < self._last_bin:
+            raise ValueError(f"travelled distance went back (bin {b} after {self._last_bin})")
+        self._last_bin = b
+        self._store[b] = (x, var)  # the latest frame in a bin stands for it
+        for old in [k for k in self._store if k <= b - self.lookaheads]:
+            del self._store[old]
+        return self._fuse(b)
+
+    def candidates(self, b: int) -> tuple[np.ndarray, np.ndarray]:
+        """X(b) and the variances of its members, ordered by lookahead k."""
+        xs, vs = [], []
+        for k in range(self.lookaheads):
+            entry = self._store.get(b - k)
+            if entry is not None:
+                xs.append(entry[0][k])
+                vs.append(entry[1][k])
+        return np.array(xs), np.array(vs)
+
+    def _fuse(self, b: int) -> Fused:
+        xs, vs = self.candidates(b)
+        if self.mode == "none":
+            return Fused(float(xs[0]), float(vs[0]), 1)
+        if self.mode == "uniform":
+            return Fused(float(xs.mean()), float(vs.mean() / len(xs)), len(xs))
+        lam = 1.0 / np.maximum(vs, self.min_variance)  # an infinite variance gives lambda = 0
+        total = lam.sum()
+        if not total > 0:  # every member infinitely unsure: no preference among them
+            return Fused(float(xs.mean()), math.inf, len(xs))
+        return Fused(float((lam * xs).sum() / total), float(1.0 / total), len(xs))

@@ -1,0 +1,109 @@
+import math
+
+import numpy as np
+import pytest
+
+from lidarnav.deploy.fusion import EvidentialFusion
+
+
+def _nig_with_var(var):
+    """NIG parameters whose epistemic variance beta / (nu (alpha - 1)) is var."""
+    var = np.asarray(var, dtype=float)
+    return np.zeros_like(var), np.ones_like(var), np.full_like(var, 2.0), var
+
+
+def _drive(fusion, frames):
+    out = None
+    for d, x, var in frames:
+        out = fusion.update(d, np.asarray(x, float), None if var is None else _nig_with_var(var))
+    return out
+
+
+K = 3
+
+
+def _outlier_frames():
+    # three frames one metre apart; every prediction aims at 0.1 1/m at metre 2, except the
+    # current frame's x_0, an outlier (a LiDAR failure) with a huge variance
+    return [
+        (0.0, [0.0, 0.0, 0.1], [1.0, 1.0, 0.01]),
+        (1.0, [0.0, 0.1, 0.0], [1.0, 0.01, 1.0]),
+        (2.0, [5.0, 0.0, 0.0], [1e6, 1.0, 1.0]),
+    ]
+
+
+def test_evidential_ignores_unsure_outlier_uniform_does_not():
+    ev = _drive(EvidentialFusion(K, mode="evidential"), _outlier_frames())
+    uni = _drive(EvidentialFusion(K, mode="uniform"), _outlier_frames())
+    none = _drive(EvidentialFusion(K, mode="none"), _outlier_frames())
+    lam = np.array([1e-6, 100.0, 100.0])
+    assert ev.control == pytest.approx((lam @ [5.0, 0.1, 0.1]) / lam.sum(), rel=1e-12)
+    assert abs(ev.control - 0.1) < 1e-6 and ev.n == 3
+    assert ev.variance == pytest.approx(1.0 / lam.sum())
+    assert uni.control == pytest.approx((5.0 + 0.1 + 0.1) / 3)
+    assert none.control == 5.0 and none.n == 1
+
+
+def test_weighted_mean_is_not_the_papers_doubly_normalised_sum():
+    ev = _drive(EvidentialFusion(2), [(0.0, [0.0, 0.4], [1.0, 1.0]), (1.0, [0.2, 0.0], [3.0, 1.0])])
+    # lambda = (1/3, 1): weighted mean (0.2/3 + 0.4) / (4/3) = 0.35; the pseudo-code's
+    # sum(lambda_hat x) / n would give 0.175
+    assert ev.control == pytest.approx(0.35)
+
+
+def test_start_up_and_reset_use_only_what_exists():
+    f = EvidentialFusion(K)
+    first = f.update(0.0, np.array([0.3, 9.0, 9.0]), _nig_with_var([2.0, 1.0, 1.0]))
+    assert first.control == 0.3 and first.n == 1
+    second = f.update(1.0, np.array([0.1, 9.0, 9.0]), _nig_with_var([1.0, 1.0, 1.0]))
+    assert second.n == 2 and second.control == pytest.approx(9.0 * 0.5 + 0.1 * 0.5)
+    f.reset()
+    after = f.update(2.0, np.array([0.2, 7.0, 7.0]), _nig_with_var([1.0, 1.0, 1.0]))
+    assert after.control == 0.2 and after.n == 1
+
+
+def test_skipped_bins_contribute_nothing():
+    f = EvidentialFusion(4, mode="uniform")
+    f.update(0.0, np.array([0.0, 1.0, 2.0, 3.0]))
+    out = f.update(2.2, np.array([10.0, 11.0, 12.0, 13.0]))  # bins 1 skipped, now bin 2
+    # X(2) = {x_0(2), x_2(0)} = {10, 2}
+    assert out.n == 2 and out.control == pytest.approx(6.0)
+    out = f.update(4.9, np.array([20.0, 21.0, 22.0, 23.0]))  # bin 5: X = {x_0(5), x_3(2)}
+    assert out.n == 2 and out.control == pytest.approx((20.0 + 13.0) / 2)
+
+
+def test_latest_frame_in_a_bin_stands_for_it_and_old_bins_expire():
+    f = EvidentialFusion(2, mode="uniform", spacing=2.0)
+    f.update(0.0, np.array([0.0, 1.0]))
+    f.update(0.9, np.array([0.0, 3.0]))  # still bin 0 (spacing 2 m): replaces the first
+    assert f.update(2.0, np.array([5.0, 0.0])).control == pytest.approx(4.0)
+    out = f.update(6.0, np.array([7.0, 0.0]))
+    assert out.n == 1 and out.control == 7.0
+
+
+def test_predictive_variance_option_changes_weights():
+    # same epistemic variance, different nu: predictive var = epi * (1 + nu) differs
+    nig_a = (np.zeros(2), np.array([1.0, 1.0]), np.array([2.0, 2.0]), np.array([1.0, 1.0]))
+    nig_b = (np.zeros(2), np.array([9.0, 9.0]), np.array([2.0, 2.0]), np.array([9.0, 9.0]))
+    for variance, expected in (("epistemic", 0.5), ("predictive", (1 / 2) / (1 / 2 + 1 / 10))):
+        f = EvidentialFusion(2, variance=variance)
+        f.update(0.0, np.array([0.0, 0.0]), nig_b)
+        out = f.update(1.0, np.array([1.0, 0.0]), nig_a)  # X = {1.0 (var a), 0.0 (var b)}
+        assert out.control == pytest.approx(expected)
+
+
+def test_bad_input_raises():
+    f = EvidentialFusion(2)
+    with pytest.raises(ValueError):
+        f.update(0.0, np.zeros(3), _nig_with_var([1.0, 1.0, 1.0]))
+    with pytest.raises(ValueError, match="NIG"):
+        f.update(0.0, np.zeros(2), None)
+    with pytest.raises(ValueError):
+        f.update(math.nan, np.zeros(2), _nig_with_var([1.0, 1.0]))
+    with pytest.raises(ValueError, match="variance"):
+        f.update(0.0, np.zeros(2), (np.zeros(2), np.ones(2), np.array([0.5, 2.0]), np.ones(2)))
+    f.update(5.0, np.zeros(2), _nig_with_var([1.0, 1.0]))
+    with pytest.raises(ValueError, match="back"):
+        f.update(2.0, np.zeros(2), _nig_with_var([1.0, 1.0]))
+    with pytest.raises(ValueError):
+        EvidentialFusion(2, mode="median")
