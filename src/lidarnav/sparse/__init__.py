@@ -1,0 +1,19 @@
+"""lidarnav.sparse: a sparse 3D convolution engine in PyTorch (depends on torch alone).
+
+Sites are exact integer coordinates; kernel maps are built on the tensor's device by sorted search
+over exact packed keys and cached per stride, so every conv of a level shares one; convs run as
+gather-GEMM-scatter with a custom backward that reuses the maps. See conv.py for the semantics.
+"""
+
+from .conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, count_macs, set_deterministic, sparse_conv
+from .coords import voxelize
+from .kmap import KernelMap, kernel_offsets
+from .nn import BatchNorm, GlobalAvgPool, GlobalMaxPool, ReLU, global_avg_pool, global_max_pool
+from .tensor import MapCache, SparseTensor, sparse_collate
+
+__all__ = [
+    "SparseTensor", "sparse_collate", "MapCache", "voxelize", "KernelMap", "kernel_offsets",
+    "SubMConv3d", "SparseConv3d", "SparseInverseConv3d", "sparse_conv", "count_macs",
+    "set_deterministic", "BatchNorm", "ReLU", "GlobalAvgPool", "GlobalMaxPool",
+    "global_avg_pool", "global_max_pool",
+]

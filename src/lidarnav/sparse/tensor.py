@@ -1,0 +1,162 @@
+"""SparseTensor: features on integer sites, and the kernel maps its layers share."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .coords import CoordPacker, downsample_coords
+from .kmap import KernelMap, strided_map, submanifold_map
+
+
+class MapCache:
+    """Coordinates and kernel maps of one network pass, shared by every tensor derived from the input.
+
+    Keyed by tensor stride (and kernel size, dilation), so all convs of a level reuse one map and
+    an inverse conv reuses the map of the downsampling conv it undoes.
+    """
+
+    def __init__(self):
+        self._store: dict[tuple, object] = {}
+
+    def coords(self, stride: int) -> torch.Tensor:
+        return self._store[("coords", stride)]
+
+    def set_coords(self, stride: int, coords: torch.Tensor) -> None:
+        self._store.setdefault(("coords", stride), coords)
+
+    def _keys(self, stride: int) -> tuple[CoordPacker, torch.Tensor, torch.Tensor | None]:
+        """Packer, sorted keys and the sorting permutation (None when coords are already sorted)."""
+        entry = self._store.get(("keys", stride))
+        if entry is None:
+            coords = self.coords(stride)
+            packer = CoordPacker(coords)
+            keys = packer.pack(coords)
+            order = None
+            if keys.numel() > 1 and not bool((keys[1:] > keys[:-1]).all()):
+                keys, order = torch.sort(keys)
+                if bool((keys[1:] == keys[:-1]).any()):
+                    raise ValueError("coords contain duplicate sites; voxelize or merge them first")
+            entry = (packer, keys, order)
+            self._store[("keys", stride)] = entry
+        return entry
+
+    def submanifold(self, stride: int, kernel_size: int, dilation: int) -> KernelMap:
+        key = ("subm", stride, kernel_size, dilation)
+        kmap = self._store.get(key)
+        if kmap is None:
+            packer, keys, order = self._keys(stride)
+            kmap = submanifold_map(keys, packer, kernel_size, dilation)
+            if order is not None:  # back from sorted rows to the tensor's rows
+                kmap = KernelMap(
+                    kmap.n_in, kmap.n_out, kmap.kernel_volume,
+                    [order[t] for t in kmap.in_idx], [order[t] for t in kmap.out_idx], kmap.identity,
+                )
+            self._store[key] = kmap
+        return kmap
+
+    def downsample(self, stride: int, kernel_size: int, factor: int) -> tuple[torch.Tensor, KernelMap]:
+        """Coarse coords (at stride * factor) and the map of a strided conv from `stride`."""
+        key = ("down", stride, kernel_size, factor)
+        entry = self._store.get(key)
+        if entry is None:
+            fine = self.coords(stride)
+            coarse, inverse = downsample_coords(fine, factor)
+            self.set_coords(stride * factor, coarse)
+            packer, coarse_keys, _ = self._keys(stride * factor)
+            entry = (coarse, strided_map(fine, coarse_keys, packer, inverse, kernel_size, factor))
+            self._store[key] = entry
+        return entry
+
+    def upsample(self, stride: int, kernel_size: int, factor: int) -> tuple[torch.Tensor, KernelMap]:
+        """Fine coords (at stride // factor) and the transposed map of the conv that made `stride`."""
+        fine_stride = stride // factor
+        key = ("down", fine_stride, kernel_size, factor)
+        if key not in self._store:
+            raise ValueError(
+                f"no stride-{factor} conv with kernel {kernel_size} led to stride {stride}: "
+                "an inverse conv undoes a downsampling conv of the same pass"
+            )
+        _, kmap = self._store[key]
+        return self.coords(fine_stride), kmap.transposed()
+
+
+class SparseTensor:
+    """Features `feats` [N, C] on sites `coords` int32 [N, 4] = (batch, x, y, z).
+
+    Coordinates are in units of the tensor's own grid; `stride` is that grid's spacing in input
+    voxels (1 for the input, 2 after one stride-2 conv, ...). Sites must be unique.
+    """
+
+    def __init__(
+        self,
+        feats: torch.Tensor,
+        coords: torch.Tensor,
+        stride: int = 1,
+        batch_size: int | None = None,
+        maps: MapCache | None = None,
+    ):
+        if not isinstance(feats, torch.Tensor) or feats.dim() != 2:
+            raise ValueError(f"feats must be a tensor [N, C], got {getattr(feats, 'shape', type(feats))}")
+        if not isinstance(coords, torch.Tensor) or coords.dim() != 2 or coords.shape[1] != 4:
+            raise ValueError(
+                f"coords must be a tensor [N, 4] (batch, x, y, z), got {getattr(coords, 'shape', type(coords))}"
+            )
+        if coords.dtype not in (torch.int32, torch.int64, torch.int16):
+            raise ValueError(f"coords must be integer (int32), got {coords.dtype}")
+        if feats.shape[0] != coords.shape[0]:
+            raise ValueError(f"feats has {feats.shape[0]} rows but coords has {coords.shape[0]}")
+        if feats.device != coords.device:
+            raise ValueError(f"feats on {feats.device} but coords on {coords.device}")
+        if not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be a positive int, got {stride!r}")
+        coords = coords.to(torch.int32)
+        n = coords.shape[0]
+        if n and int(coords[:, 0].min()) < 0:
+            raise ValueError("batch indices in coords[:, 0] must be >= 0")
+        if batch_size is None:
+            batch_size = int(coords[:, 0].max()) + 1 if n else 1
+        self.feats = feats
+        self.coords = coords
+        self.stride = stride
+        self.batch_size = batch_size
+        self.maps = maps if maps is not None else MapCache()
+        self.maps.set_coords(stride, coords)
+
+    def replace(self, feats: torch.Tensor) -> "SparseTensor":
+        """The same sites (and maps) with new features."""
+        if feats.shape[0] != self.feats.shape[0]:
+            raise ValueError(f"new feats have {feats.shape[0]} rows, expected {self.feats.shape[0]}")
+        return SparseTensor(feats, self.coords, self.stride, self.batch_size, self.maps)
+
+    @property
+    def device(self) -> torch.device:
+        return self.feats.device
+
+    def __len__(self) -> int:
+        return self.feats.shape[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"SparseTensor(n={len(self)}, channels={self.feats.shape[1]}, stride={self.stride}, "
+            f"batch_size={self.batch_size}, device={self.device})"
+        )
+
+    def to(self, device) -> "SparseTensor":
+        """A copy on `device` (kernel maps are rebuilt there)."""
+        return SparseTensor(self.feats.to(device), self.coords.to(device), self.stride, self.batch_size)
+
+
+def sparse_collate(coords: Sequence[torch.Tensor], feats: Sequence[torch.Tensor]) -> SparseTensor:
+    """Batch per-sample sites [M_b, 3] and features [M_b, C] into one SparseTensor (batch index first)."""
+    if len(coords) != len(feats):
+        raise ValueError(f"{len(coords)} coord tensors but {len(feats)} feature tensors")
+    if not coords:
+        raise ValueError("nothing to collate")
+    rows = []
+    for b, c in enumerate(coords):
+        if c.dim() != 2 or c.shape[1] != 3:
+            raise ValueError(f"sample {b}: coords must be [M, 3], got {tuple(c.shape)}")
+        rows.append(torch.cat([torch.full((c.shape[0], 1), b, dtype=torch.int32, device=c.device), c.to(torch.int32)], 1))
+    return SparseTensor(torch.cat(list(feats)), torch.cat(rows), batch_size=len(coords))

@@ -1,0 +1,222 @@
+"""The sparse engine against dense torch.nn.functional.conv3d / conv_transpose3d references."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lidarnav.sparse import (
+    SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, count_macs, kernel_offsets, sparse_conv,
+)
+
+
+def random_tensor(gen, batch=2, grid=8, density=0.2, channels=3, dtype=torch.float32):
+    """Random unique sites in [0, grid)^3 per batch item, shuffled so rows are not sorted."""
+    rows = []
+    for b in range(batch):
+        occupied = torch.rand(grid, grid, grid, generator=gen) < density
+        xyz = occupied.nonzero().to(torch.int32)
+        rows.append(torch.cat([torch.full((len(xyz), 1), b, dtype=torch.int32), xyz], 1))
+    coords = torch.cat(rows)
+    coords = coords[torch.randperm(len(coords), generator=gen)]
+    feats = torch.randn(len(coords), channels, generator=gen, dtype=dtype)
+    return SparseTensor(feats.requires_grad_(), coords, batch_size=batch)
+
+
+def densify(feats, coords, batch, grid):
+    dense = feats.new_zeros(batch, feats.shape[1], grid, grid, grid)
+    b, x, y, z = coords.long().unbind(1)
+    dense[b, :, x, y, z] = feats
+    return dense
+
+
+def read_sites(dense, coords):
+    b, x, y, z = coords.long().unbind(1)
+    return dense[b, :, x, y, z]
+
+
+def dense_weight(weight, k):
+    """[k^3, Cin, Cout] -> conv3d's [Cout, Cin, k, k, k]."""
+    return weight.view(k, k, k, weight.shape[1], weight.shape[2]).permute(4, 3, 0, 1, 2)
+
+
+def check_grads(out_sparse, out_ref, inputs_sparse, inputs_ref, gen, atol=1e-4):
+    torch.testing.assert_close(out_sparse, out_ref, atol=atol, rtol=1e-4)
+    proj = torch.randn(out_sparse.shape, generator=gen, dtype=out_sparse.dtype)
+    gs = torch.autograd.grad((out_sparse * proj).sum(), inputs_sparse)
+    gr = torch.autograd.grad((out_ref * proj).sum(), inputs_ref)
+    for a, b in zip(gs, gr):
+        torch.testing.assert_close(a, b, atol=atol, rtol=1e-4)
+
+
+@pytest.mark.parametrize("cin,cout", [(1, 1), (3, 5), (16, 8)])
+@pytest.mark.parametrize("density", [0.05, 0.3, 0.9])
+def test_submanifold_matches_dense(cin, cout, density):
+    gen = torch.Generator().manual_seed(cin * 100 + int(density * 10))
+    grid, batch = 9, 2
+    x = random_tensor(gen, batch, grid, density, cin)
+    conv = SubMConv3d(cin, cout, 3)
+    out = conv(x)
+    assert torch.equal(out.coords, x.coords)
+    dense = densify(x.feats, x.coords, batch, grid)
+    ref = read_sites(F.conv3d(dense, dense_weight(conv.weight, 3), padding=1), x.coords)
+    check_grads(out.feats, ref, (x.feats, conv.weight), (x.feats, conv.weight), gen)
+
+
+@pytest.mark.parametrize("kernel", [1, 5])
+def test_submanifold_other_kernels(kernel):
+    gen = torch.Generator().manual_seed(kernel)
+    x = random_tensor(gen, 2, 9, 0.3, 4)
+    conv = SubMConv3d(4, 3, kernel)
+    dense = densify(x.feats, x.coords, 2, 9)
+    ref = read_sites(F.conv3d(dense, dense_weight(conv.weight, kernel), padding=kernel // 2), x.coords)
+    check_grads(conv(x).feats, ref, (x.feats, conv.weight), (x.feats, conv.weight), gen)
+
+
+def test_submanifold_dilation():
+    gen = torch.Generator().manual_seed(7)
+    x = random_tensor(gen, 1, 10, 0.3, 2)
+    conv = SubMConv3d(2, 3, 3, dilation=2)
+    dense = densify(x.feats, x.coords, 1, 10)
+    ref = read_sites(F.conv3d(dense, dense_weight(conv.weight, 3), padding=2, dilation=2), x.coords)
+    check_grads(conv(x).feats, ref, (x.feats, conv.weight), (x.feats, conv.weight), gen)
+
+
+def expected_coarse(coords, factor):
+    c = coords.numpy().copy()
+    c[:, 1:] = np.floor_divide(c[:, 1:], factor)
+    return np.unique(c, axis=0)
+
+
+@pytest.mark.parametrize("kernel", [2, 3])
+@pytest.mark.parametrize("cin,cout", [(1, 2), (8, 16)])
+@pytest.mark.parametrize("density", [0.1, 0.6])
+def test_strided_matches_dense(kernel, cin, cout, density):
+    gen = torch.Generator().manual_seed(kernel * 10 + cin + int(density * 100))
+    grid, batch = 10, 2
+    x = random_tensor(gen, batch, grid, density, cin)
+    conv = SparseConv3d(cin, cout, kernel, stride=2)
+    out = conv(x)
+    assert out.stride == 2
+    np.testing.assert_array_equal(out.coords.numpy(), expected_coarse(x.coords, 2))
+    dense = densify(x.feats, x.coords, batch, grid)
+    ref = read_sites(F.conv3d(dense, dense_weight(conv.weight, kernel), stride=2, padding=(kernel - 1) // 2), out.coords)
+    check_grads(out.feats, ref, (x.feats, conv.weight), (x.feats, conv.weight), gen)
+
+
+@pytest.mark.parametrize("kernel", [2, 3])
+def test_inverse_matches_conv_transpose(kernel):
+    gen = torch.Generator().manual_seed(40 + kernel)
+    grid, batch, cin, cout = 10, 2, 6, 4
+    x = random_tensor(gen, batch, grid, 0.3, 5)
+    coarse = SparseConv3d(5, cin, kernel)(x)
+    coarse = coarse.replace(torch.randn(len(coarse), cin, generator=gen).requires_grad_())
+    inv = SparseInverseConv3d(cin, cout, kernel)
+    out = inv(coarse)
+    assert torch.equal(out.coords, x.coords) and out.stride == 1
+    wt = inv.weight.view(kernel, kernel, kernel, cin, cout).permute(3, 4, 0, 1, 2)
+    dense = densify(coarse.feats, coarse.coords, batch, grid // 2)
+    full = F.conv_transpose3d(dense, wt, stride=2, padding=(kernel - 1) // 2, output_padding=kernel % 2)
+    ref = read_sites(full, x.coords)
+    check_grads(out.feats, ref, (coarse.feats, inv.weight), (coarse.feats, inv.weight), gen)
+
+
+def test_reuses_maps_within_a_pass():
+    gen = torch.Generator().manual_seed(3)
+    x = random_tensor(gen, 1, 8, 0.3, 2)
+    a = SubMConv3d(2, 2)(x)
+    b = SubMConv3d(2, 2)(a)
+    assert x.maps.submanifold(1, 3, 1) is b.maps.submanifold(1, 3, 1)
+    d = SparseConv3d(2, 2)(b)
+    up = SparseInverseConv3d(2, 2)(d)
+    assert up.maps.upsample(2, 2, 2)[1] is d.maps.downsample(1, 2, 2)[1].transposed()
+
+
+def test_gradcheck_float64():
+    gen = torch.Generator().manual_seed(11)
+    for make in (lambda: SubMConv3d(2, 3), lambda: SparseConv3d(2, 3, 3), lambda: SparseConv3d(2, 3, 2)):
+        x = random_tensor(gen, 2, 4, 0.4, 2, dtype=torch.float64)
+        conv = make().double()
+        kmap = (x.maps.submanifold(1, 3, 1) if isinstance(conv, SubMConv3d)
+                else x.maps.downsample(1, conv.kernel_size, 2)[1])
+        w = conv.weight.detach().clone().requires_grad_()
+        assert torch.autograd.gradcheck(lambda f, w: sparse_conv(f, w, kmap), (x.feats, w))
+
+
+def test_empty_tensor_passes_every_conv():
+    x = SparseTensor(torch.zeros(0, 4, requires_grad=True), torch.zeros(0, 4, dtype=torch.int32))
+    y = SubMConv3d(4, 8)(x)
+    d = SparseConv3d(8, 16, 3)(y)
+    u = SparseInverseConv3d(16, 8, 3)(d)
+    assert y.feats.shape == (0, 8) and d.feats.shape == (0, 16) and u.feats.shape == (0, 8)
+    u.feats.sum().backward()
+    assert x.feats.grad.shape == (0, 4)
+
+
+def test_mac_count_is_pairs_times_channels():
+    gen = torch.Generator().manual_seed(5)
+    x = random_tensor(gen, 1, 8, 0.3, 4)
+    with count_macs() as layers:
+        SubMConv3d(4, 6)(x)
+    # independent pair count: for every site and offset, is the neighbour a site?
+    sites = {tuple(c) for c in x.coords.tolist()}
+    pairs = sum((b, px + o[0], py + o[1], pz + o[2]) in sites
+                for (b, px, py, pz) in sites for o in kernel_offsets(3))
+    assert layers[0]["pairs"] == pairs and layers[0]["macs"] == pairs * 4 * 6
+
+
+def test_bit_identical_at_one_and_two_threads():
+    gen = torch.Generator().manual_seed(21)
+    x = random_tensor(gen, 2, 24, 0.15, 16)
+    convs = [SubMConv3d(16, 32), SparseConv3d(32, 32, 2), SparseConv3d(32, 16, 3), SubMConv3d(16, 16)]
+    results = []
+    before = torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            xt = SparseTensor(x.feats.detach().clone().requires_grad_(), x.coords)
+            y = xt
+            for c in convs:
+                y = c(y)
+            y.feats.square().sum().backward()
+            results.append([y.feats.detach(), xt.feats.grad] + [c.weight.grad.clone() for c in convs])
+            for c in convs:
+                c.weight.grad = None
+    finally:
+        torch.set_num_threads(before)
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize(
+    "feats,coords,match",
+    [
+        (torch.zeros(3, 2), torch.zeros(3, 4), "integer"),
+        (torch.zeros(3, 2), torch.zeros(3, 3, dtype=torch.int32), r"\[N, 4\]"),
+        (torch.zeros(2, 2), torch.zeros(3, 4, dtype=torch.int32), "rows"),
+        (torch.zeros(3), torch.zeros(3, 4, dtype=torch.int32), r"\[N, C\]"),
+        (torch.zeros(1, 2), -torch.ones(1, 4, dtype=torch.int32), "batch"),
+    ],
+)
+def test_bad_input_raises(feats, coords, match):
+    with pytest.raises(ValueError, match=match):
+        SparseTensor(feats, coords)
+
+
+def test_duplicate_sites_and_wrong_channels_raise():
+    coords = torch.tensor([[0, 1, 1, 1], [0, 0, 0, 0], [0, 1, 1, 1]], dtype=torch.int32)
+    with pytest.raises(ValueError, match="duplicate"):
+        SubMConv3d(2, 2)(SparseTensor(torch.zeros(3, 2), coords))
+    with pytest.raises(ValueError, match="channels"):
+        SubMConv3d(3, 2)(SparseTensor(torch.zeros(3, 2), coords))
+
+
+def test_offsets_follow_itertools_order():
+    assert kernel_offsets(3)[0] == (-1, -1, -1)
+    assert kernel_offsets(3)[1] == (-1, -1, 0)
+    assert kernel_offsets(3)[13] == (0, 0, 0)
+    assert kernel_offsets(2) == [tuple(a) for a in itertools.product(range(2), repeat=3)]
