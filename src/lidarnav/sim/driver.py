@@ -1,0 +1,305 @@
+"""The expert driver: follows a route through the road graph along the right lane centre.
+
+A route is a walk over `RoadNetwork.graph()` nodes. `lane_path` turns it into the path the
+expert drives: each road's centre line shifted right to the middle of the right lane (two-way
+roads; one-way roads are driven on their centre), joined at each junction by a smooth cubic
+Hermite curve between points `corner_m` back and ahead of it, so turns have a radius a car can
+drive. The expert is a pure-pursuit controller whose target wanders sideways as an
+Ornstein-Uhlenbeck process (a human does not hold the centre exactly) and whose speed follows a
+profile that slows for the path's curvature (lateral-acceleration limit, braking ahead).
+
+Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
+before to `turn_after` m after a junction where the route turns by more than `turn_angle`;
+`junk` where the car is off the lane centre by more than `junk_offset` m, heads off by more than
+`junk_heading` rad or crawls under 1 m/s (lane-stable training data must not hold such frames);
+`lane_stable` otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lidarnav.sim.vehicle import VehicleState
+
+
+@dataclass(frozen=True)
+class Junction:
+    """Where the route passes an intersection: arc length s (m) on the path, node, turn (rad, left +)."""
+
+    s: float
+    node: int
+    turn: float
+
+
+@dataclass
+class LanePath:
+    """A densely sampled driving path: points [M, 2], arc length s [M], heading and curvature [M].
+
+    `centreline` [P, 2] is the route along the road centre lines (what a route planner outputs).
+    """
+
+    nodes: list[int]
+    xy: np.ndarray
+    s: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+    junctions: list[Junction]
+    centreline: np.ndarray
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def at(self, s: float) -> tuple[np.ndarray, float]:
+        """Point and heading at arc length s (clamped to the path)."""
+        i = int(np.clip(np.searchsorted(self.s, s), 1, len(self.s) - 1))
+        f = float(np.clip((s - self.s[i - 1]) / (self.s[i] - self.s[i - 1]), 0.0, 1.0))
+        return self.xy[i - 1] + f * (self.xy[i] - self.xy[i - 1]), float(self.heading[i - 1])
+
+    def project(self, x: float, y: float, s_hint: float | None = None,
+                window: tuple[float, float] = (-10.0, 40.0)) -> tuple[float, float, float]:
+        """(s, lateral offset, path heading) of the point nearest to (x, y); offset left +.
+
+        With s_hint only the stretch [s_hint + window[0], s_hint + window[1]] is searched, so a
+        path that passes near itself is not confused.
+        """
+        lo, hi = 0, len(self.s) - 1
+        if s_hint is not None:
+            lo = max(int(np.searchsorted(self.s, s_hint + window[0])) - 1, 0)
+            hi = min(int(np.searchsorted(self.s, s_hint + window[1])) + 1, len(self.s) - 1)
+        a, b = self.xy[lo:hi], self.xy[lo + 1:hi + 1]
+        ab = b - a
+        seg2 = np.maximum((ab ** 2).sum(1), 1e-12)
+        p = np.array([x, y])
+        t = np.clip(((p - a) * ab).sum(1) / seg2, 0.0, 1.0)
+        foot = a + t[:, None] * ab
+        i = int(np.argmin(((foot - p) ** 2).sum(1)))
+        d = ab[i] / math.sqrt(seg2[i])
+        rel = p - foot[i]
+        return (float(self.s[lo + i] + t[i] * math.sqrt(seg2[i])),
+                float(d[0] * rel[1] - d[1] * rel[0]), math.atan2(d[1], d[0]))
+
+
+def _edge(graph, u: int, v: int) -> dict:
+    """The shortest of the parallel edges u -> v."""
+    data = graph.get_edge_data(u, v)
+    if not data:
+        raise ValueError(f"the route has no road from node {u} to node {v}")
+    return min(data.values(), key=lambda e: e["length"])
+
+
+def _cut(xy: np.ndarray, start: float, end: float) -> np.ndarray:
+    """The part of polyline xy between arc lengths start and end (interpolated end points)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    inner = xy[(s > start) & (s < end)]
+    ends = [np.array([np.interp(v, s, xy[:, 0]), np.interp(v, s, xy[:, 1])]) for v in (start, end)]
+    return np.vstack([ends[0], inner, ends[1]])
+
+
+def _offset_right(xy: np.ndarray, offset: float) -> np.ndarray:
+    """Polyline shifted `offset` m to its right (mitred vertices, miter length capped at 2x)."""
+    d = np.diff(xy, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    right = np.stack([d[:, 1], -d[:, 0]], axis=1)
+    vert = np.vstack([right[:1], right[:-1] + right[1:], right[-1:]])
+    vert /= np.maximum(np.linalg.norm(vert, axis=1, keepdims=True), 1e-12)
+    cos_half = np.vstack([[1.0], (vert[1:-1] * right[1:]).sum(1, keepdims=True), [1.0]])
+    return xy + offset * vert / np.maximum(cos_half, 0.5)
+
+
+def _direction(xy: np.ndarray, at_end: bool, span: float = 10.0) -> np.ndarray:
+    """Unit travel direction over the last (at_end) or first `span` metres of a polyline."""
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    total = float(seg.sum())
+    piece = _cut(xy, max(total - span, 0.0), total) if at_end else _cut(xy, 0.0, min(span, total))
+    v = piece[-1] - piece[0]
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def _hermite(p0, d0, p1, d1, step: float) -> np.ndarray:
+    """Cubic Hermite curve from p0 (direction d0) to p1 (direction d1), tangents scaled by the chord."""
+    chord = float(np.linalg.norm(p1 - p0))
+    n = max(int(math.ceil(1.5 * chord / step)), 2)
+    t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
+    h00, h10 = 2 * t ** 3 - 3 * t ** 2 + 1, t ** 3 - 2 * t ** 2 + t
+    h01, h11 = -2 * t ** 3 + 3 * t ** 2, t ** 3 - t ** 2
+    return h00 * p0 + h10 * chord * d0 + h01 * p1 + h11 * chord * d1
+
+
+def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    xy = xy[keep]
+    s = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-6])])
+    si = np.arange(0.0, s[-1], step)
+    si = np.append(si, s[-1]) if s[-1] - si[-1] > 1e-6 else si
+    return np.stack([np.interp(si, s, xy[:, 0]), np.interp(si, s, xy[:, 1])], axis=1), si
+
+
+def lane_offset(edge: dict) -> float:
+    """Distance (m) from the road centre line to the driven lane centre, right positive."""
+    return 0.0 if edge["oneway"] else edge["width"] / 4.0
+
+
+def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
+              smooth_m: float = 3.0) -> LanePath:
+    """The right-lane path of a route given as graph nodes; see the module docstring.
+
+    At a junction each road is cut `corner_m` m (at most 40 % of its length) from the node, and
+    the gap is bridged by a Hermite curve; a sharper turn gets a longer bridge (corner_m scales
+    with tan(turn / 2), so the turn radius stays about corner_m).
+    """
+    if len(nodes) < 2:
+        raise ValueError("a route needs at least two nodes")
+    edges = [_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
+    lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in edges]
+    lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
+    turns = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        din, dout = _direction(a["geometry"], True), _direction(b["geometry"], False)
+        turns.append(math.atan2(din[0] * dout[1] - din[1] * dout[0], float(din @ dout)))
+    cut = [corner_m * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t in turns]
+    pieces, centre, junctions, s_at = [], [], [], 0.0
+    for i, lane in enumerate(lanes):
+        start = min(cut[i - 1], 0.4 * lengths[i]) if i > 0 else 0.0
+        end = lengths[i] - (min(cut[i], 0.4 * lengths[i]) if i < len(turns) else 0.0)
+        # the lane polyline's length differs from the centre line's by the offset at bends
+        scale = float(np.linalg.norm(np.diff(lane, axis=0), axis=1).sum()) / lengths[i]
+        piece = _cut(lane, start * scale, end * scale)
+        if pieces:
+            prev = pieces[-1]
+            bridge = _hermite(prev[-1], _direction(prev, True, 2.0), piece[0],
+                              _direction(piece, False, 2.0), step)
+            pieces.append(bridge)
+        pieces.append(piece)
+        centre.append(edges[i]["geometry"] if i == 0 else edges[i]["geometry"][1:])
+    xy, s = _resample(np.vstack(pieces), step)
+    d = np.diff(xy, axis=0)
+    heading = np.arctan2(d[:, 1], d[:, 0])
+    heading = np.append(heading, heading[-1])
+    path = LanePath(list(nodes), xy, s, heading, np.zeros(len(s)), [], np.vstack(centre))
+    for k, node in enumerate(nodes[1:-1]):
+        nx_, ny_ = graph.nodes[node]["x"], graph.nodes[node]["y"]
+        s_hint = sum(lengths[:k + 1])
+        sj, _, _ = path.project(nx_, ny_, s_hint, window=(-30.0, 30.0))
+        junctions.append(Junction(sj, node, turns[k]))
+    path.junctions = junctions
+    unwrapped = np.unwrap(heading)
+    kappa = np.gradient(unwrapped, s)
+    width = max(int(round(smooth_m / step)), 1)
+    path.curvature = np.convolve(kappa, np.ones(width) / width, mode="same")
+    return path
+
+
+def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None) -> list[int]:
+    """A random walk over the graph's nodes of at least length_m metres, never turning back.
+
+    Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
+    than the one just driven always exists; on a one-way trap the walk ends early.
+    """
+    import networkx as nx
+
+    core = nx.k_core(nx.Graph(graph.to_undirected()), 2)
+    if core.number_of_nodes() == 0:
+        raise ValueError("the road graph has no loop to drive around")
+    allowed = set(core.nodes)
+    nodes_sorted = sorted(allowed)
+    node = start if start is not None else nodes_sorted[int(rng.integers(len(nodes_sorted)))]
+    if node not in allowed:
+        raise ValueError(f"start node {node} is on a dead-end branch")
+    route, total, prev = [node], 0.0, None
+    while total < length_m:
+        options = sorted(v for v in graph.successors(node) if v in allowed and v != prev)
+        if not options:
+            break
+        nxt = options[int(rng.integers(len(options)))]
+        total += _edge(graph, node, nxt)["length"]
+        prev, node = node, nxt
+        route.append(node)
+    return route
+
+
+@dataclass(frozen=True)
+class DriverParams:
+    """Pure pursuit, speed profile, wander and labelling knobs (m, s, m/s, rad)."""
+
+    cruise_speed: float = 10.0
+    lat_accel: float = 1.8
+    brake: float = 2.0
+    lookahead_time: float = 0.8
+    min_lookahead: float = 4.0
+    max_lookahead: float = 12.0
+    wander_std: float = 0.3  # of the pursuit target (m)
+    wander_tau: float = 4.0
+    dt: float = 0.1
+    turn_angle: float = math.radians(30.0)
+    turn_before: float = 15.0
+    turn_after: float = 10.0
+    junk_offset: float = 1.0
+    junk_heading: float = 0.3
+
+
+@dataclass(frozen=True)
+class Command:
+    """One frame of the expert: curvature (1/m), speed (m/s), maneuver label, path position s (m)."""
+
+    curvature: float
+    speed: float
+    maneuver: str
+    s: float
+    lateral: float
+
+
+class ExpertDriver:
+    """Pure pursuit along a LanePath with lateral wander; `act(state)` once per frame."""
+
+    def __init__(self, path: LanePath, rng: np.random.Generator, params: DriverParams = DriverParams()) -> None:
+        self.path, self.rng, self.params = path, rng, params
+        self.wander = 0.0
+        self.s = 0.0
+        self.speed_profile = self._speed_profile()
+        turn = np.zeros(len(path.s), dtype=bool)
+        for j in path.junctions:
+            if abs(j.turn) > params.turn_angle:
+                turn |= (path.s >= j.s - params.turn_before) & (path.s <= j.s + params.turn_after)
+        self._turn = turn
+
+    def _speed_profile(self) -> np.ndarray:
+        p = self.params
+        v = np.minimum(p.cruise_speed, np.sqrt(p.lat_accel / np.maximum(np.abs(self.path.curvature), 1e-6)))
+        ds = np.diff(self.path.s)
+        for i in range(len(v) - 2, -1, -1):  # brake in time for what lies ahead
+            v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * p.brake * ds[i]))
+        return v
+
+    @property
+    def finished(self) -> bool:
+        return self.s >= self.path.length - self.params.max_lookahead
+
+    def act(self, state: VehicleState) -> Command:
+        """Curvature and speed commands for this frame, and its maneuver label."""
+        p = self.params
+        s, lateral, heading = self.path.project(state.x, state.y, self.s)
+        self.s = max(self.s, s)
+        keep = math.exp(-p.dt / p.wander_tau)
+        self.wander = keep * self.wander + p.wander_std * math.sqrt(1 - keep * keep) * self.rng.normal()
+        look = min(max(p.lookahead_time * state.speed, p.min_lookahead), p.max_lookahead)
+        target, th = self.path.at(self.s + look)
+        target = target + self.wander * np.array([-math.sin(th), math.cos(th)])
+        dx, dy = target[0] - state.x, target[1] - state.y
+        c, n = math.cos(state.yaw), math.sin(state.yaw)
+        fwd, left = c * dx + n * dy, -n * dx + c * dy
+        kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6)
+        # speed: the profile a little ahead, to cover the actuation latency
+        i = min(int(np.searchsorted(self.path.s, self.s + state.speed * 0.5)), len(self.path.s) - 1)
+        heading_err = abs(math.remainder(state.yaw - heading, 2 * math.pi))
+        if abs(lateral) > p.junk_offset or heading_err > p.junk_heading or state.speed < 1.0:
+            label = "junk"
+        elif self._turn[min(int(np.searchsorted(self.path.s, self.s)), len(self._turn) - 1)]:
+            label = "turn"
+        else:
+            label = "lane_stable"
+        return Command(kappa, float(self.speed_profile[i]), label, self.s, lateral)

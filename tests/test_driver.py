@@ -1,0 +1,127 @@
+import math
+
+import numpy as np
+import pytest
+
+from lidarnav.data.osm import LocalProjection, Road, RoadNetwork
+from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
+from lidarnav.sim.vehicle import Vehicle, VehicleParams
+
+WIDTH = 7.0
+
+
+def _road(way_id, ids, pts, oneway=False):
+    return Road(way_id, np.asarray(ids, np.int64), np.asarray(pts, float), WIDTH, oneway, "residential")
+
+
+def _cross():
+    """An X intersection at node 0 with 120 m arms west (1), east (2), north (3), south (4)."""
+    t = np.linspace(0, 120, 13)
+    arms = {1: (-1, 0), 2: (1, 0), 3: (0, 1), 4: (0, -1)}
+    roads = []
+    for end, (ex, ey) in arms.items():
+        pts = np.stack([t * ex, t * ey], 1)
+        ids = [0] + [1000 * end + i for i in range(1, 12)] + [end]
+        roads.append(_road(end, ids, pts))
+    return RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
+
+
+def _grid(n=4, block=80.0):
+    roads, wid = [], 0
+    node = lambda i, j: 10 * i + j + 1
+    for i in range(n):
+        for j in range(n - 1):
+            for a, b in (((i, j), (i, j + 1)), ((j, i), (j + 1, i))):
+                wid += 1
+                roads.append(_road(wid, [node(*a), node(*b)], [np.array(a) * block, np.array(b) * block]))
+    return RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
+
+
+def _drive(path, seed=0, params=DriverParams(), frames=5000):
+    rng = np.random.default_rng(seed)
+    driver = ExpertDriver(path, rng, params)
+    xy0, h0 = path.at(0.0)
+    car = Vehicle(VehicleParams(), x=xy0[0], y=xy0[1], yaw=h0, speed=params.cruise_speed)
+    log = []
+    for _ in range(frames):
+        if driver.finished:
+            break
+        cmd = driver.act(car.state)
+        log.append((cmd, car.state))
+        car.step(cmd.curvature, cmd.speed)
+    return log
+
+
+def test_lane_path_lies_on_the_right_lane_centre():
+    path = lane_path(_cross(), [1, 0, 2])  # west to east, straight through
+    assert path.length == pytest.approx(240.0, abs=0.5)
+    np.testing.assert_allclose(path.xy[:, 1], -WIDTH / 4, atol=1e-9)
+    back = lane_path(_cross(), [2, 0, 1])  # east to west: the lane is on the north side
+    np.testing.assert_allclose(back.xy[:, 1], WIDTH / 4, atol=1e-9)
+    assert [round(math.degrees(j.turn)) for j in path.junctions] == [0]
+
+
+def test_right_turn_geometry_and_drivable_radius():
+    path = lane_path(_cross(), [1, 0, 4])  # heading east, then south
+    (j,) = path.junctions
+    assert math.degrees(j.turn) == pytest.approx(-90.0)
+    start, end = path.xy[0], path.xy[-1]
+    assert start == pytest.approx([-120.0, -WIDTH / 4])
+    assert end == pytest.approx([-WIDTH / 4, -120.0])  # south-bound lane is on the west side
+    assert np.abs(path.curvature).max() < VehicleParams().max_curvature
+    assert path.curvature.min() < -0.05  # a right turn curves clockwise
+
+
+def test_expert_follows_a_straight_lane_with_human_wander():
+    path = lane_path(_cross(), [1, 0, 2])
+    log = _drive(path, seed=1)
+    lateral = np.array([c.lateral for c, _ in log])[50:]
+    assert np.abs(lateral).max() < 1.0
+    assert 0.05 < lateral.std() < 0.5  # not a machine holding the centre exactly
+    assert sum(c.maneuver == "lane_stable" for c, _ in log[50:]) / len(log[50:]) > 0.95
+    again = _drive(path, seed=1)
+    assert [c.curvature for c, _ in again] == [c.curvature for c, _ in log]
+
+
+def test_expert_slows_for_and_labels_a_left_turn():
+    params = DriverParams(cruise_speed=12.0)
+    path = lane_path(_cross(), [1, 0, 3])
+    log = _drive(path, seed=2, params=params)
+    (j,) = path.junctions
+    assert math.degrees(j.turn) == pytest.approx(90.0)
+    s = np.array([c.s for c, _ in log])
+    speed = np.array([st.speed for _, st in log])
+    near = np.abs(s - j.s) < 5
+    kmax = np.abs(path.curvature).max()
+    assert speed[near].min() <= math.sqrt(params.lat_accel / kmax) + 0.5
+    assert speed[s < j.s - 60].min() > 11.0
+    lateral = np.array([c.lateral for c, _ in log])
+    assert np.abs(lateral).max() < 1.0
+    labels = np.array([c.maneuver for c, _ in log])
+    assert set(labels[np.abs(s - j.s) < 8]) == {"turn"}
+    assert "turn" not in set(labels[np.abs(s - j.s) > 30])
+    final = log[-1][1]
+    assert final.x == pytest.approx(WIDTH / 4, abs=1.0) and final.y > 90  # north-bound lane
+
+
+def test_random_route_never_turns_back_and_is_drivable():
+    g = _grid()
+    rng = np.random.default_rng(3)
+    route = random_route(g, rng, 1500.0)
+    assert all(a != c for a, c in zip(route[:-2], route[2:]))
+    assert sum(g.get_edge_data(u, v)[0]["length"] for u, v in zip(route[:-1], route[1:])) >= 1500.0
+    log = _drive(lane_path(g, route), seed=4, frames=3000)
+    lateral = np.array([c.lateral for c, _ in log])
+    assert np.abs(lateral).max() < 1.2
+    labels = {c.maneuver for c, _ in log}
+    assert {"lane_stable", "turn"} <= labels
+
+
+def test_bad_routes_raise():
+    g = _cross()
+    with pytest.raises(ValueError):
+        lane_path(g, [1])
+    with pytest.raises(ValueError, match="no road"):
+        lane_path(g, [1, 2])
+    with pytest.raises(ValueError, match="loop"):
+        random_route(g, np.random.default_rng(0), 100.0)
