@@ -1,0 +1,98 @@
+"""LiDAR failures for closed-loop evaluation, injected by travelled distance.
+
+Each time the car passes another `every_m` metres, a failure of one of `kinds` (drawn from the
+seeded generator) takes over the next `frames` scans:
+  blackout  no returns at all;
+  frozen    the last scan before the failure, repeated (a stalled driver or network link);
+  noise     every range perturbed by `noise_std` m along its ray, plus spurious returns
+            (`clutter` times as many as real points) scattered within `clutter_range` m;
+  sector    no returns within one azimuth sector of `sector_deg` degrees (a blocked window).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+FAULT_KINDS = ("blackout", "frozen", "noise", "sector")
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """Which failures, how often (m) and for how long (frames), and their strengths."""
+
+    kinds: tuple[str, ...] = FAULT_KINDS
+    every_m: float = 50.0
+    frames: int = 5
+    noise_std: float = 0.5
+    clutter: float = 0.2
+    clutter_range: float = 30.0
+    sector_deg: float = 90.0
+
+    def __post_init__(self) -> None:
+        unknown = set(self.kinds) - set(FAULT_KINDS)
+        if not self.kinds or unknown:
+            raise ValueError(f"fault kinds must be a non-empty subset of {FAULT_KINDS}, got {self.kinds}")
+        if not self.every_m > 0 or self.frames < 1 or self.noise_std < 0 or self.clutter < 0:
+            raise ValueError(f"invalid fault configuration: {self}")
+
+
+class FaultInjector:
+    """Applies the configured failures to a stream of scans; `apply(scan, d)` once per frame."""
+
+    def __init__(self, config: FaultConfig = FaultConfig(), seed: int = 0) -> None:
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new drive: no failure active, the next one at `every_m` metres."""
+        self._next_m = self.config.every_m
+        self._left = 0
+        self._kind: str | None = None
+        self._sector = 0.0
+        self._last_clean = np.zeros((0, 4), np.float32)
+
+    def apply(self, scan: np.ndarray, d: float) -> tuple[np.ndarray, str | None]:
+        """The scan the car sees at travelled distance d (m), and the active failure (or None)."""
+        scan = np.asarray(scan, dtype=np.float32)
+        if scan.ndim != 2 or scan.shape[1] != 4:
+            raise ValueError(f"a scan is [N, 4] (x y z reflectance), got shape {scan.shape}")
+        if not math.isfinite(d):
+            raise ValueError("travelled distance must be finite")
+        if self._left == 0 and d >= self._next_m:
+            cfg = self.config
+            self._kind = cfg.kinds[int(self.rng.integers(len(cfg.kinds)))]
+            self._sector = float(self.rng.uniform(-math.pi, math.pi))
+            self._left = cfg.frames
+            self._next_m += cfg.every_m * (math.floor((d - self._next_m) / cfg.every_m) + 1)
+        if self._left == 0:
+            self._last_clean = scan
+            return scan, None
+        self._left -= 1
+        return self._corrupt(scan), self._kind
+
+    def _corrupt(self, scan: np.ndarray) -> np.ndarray:
+        cfg, kind = self.config, self._kind
+        if kind == "blackout":
+            return np.zeros((0, 4), np.float32)
+        if kind == "frozen":
+            return self._last_clean.copy()
+        if kind == "sector":
+            az = np.arctan2(scan[:, 1], scan[:, 0])
+            inside = np.abs(np.remainder(az - self._sector + math.pi, 2 * math.pi) - math.pi)
+            return scan[inside > math.radians(cfg.sector_deg) / 2]
+        # noise burst
+        rng = self.rng
+        rng_xyz = np.linalg.norm(scan[:, :3], axis=1, keepdims=True)
+        rays = scan[:, :3] / np.maximum(rng_xyz, 1e-6)
+        noisy = scan.copy()
+        noisy[:, :3] += rays * rng.normal(0.0, cfg.noise_std, (len(scan), 1))
+        n = int(round(cfg.clutter * len(scan)))
+        r = cfg.clutter_range * np.sqrt(rng.uniform(0.0, 1.0, n))
+        a = rng.uniform(-math.pi, math.pi, n)
+        spurious = np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1.7, 2.0, n),
+                             rng.uniform(0.0, 1.0, n)], axis=1).astype(np.float32)
+        return np.vstack([noisy, spurious])
