@@ -1,5 +1,10 @@
 """Heading-up bird's-eye route maps around the GPS fix.
 
+The drive's map.osm is read by `lidarnav.data.osm.read_osm` (roads as polylines in local metres);
+the route (route.json, lat/lon) and the logged GPS fixes are projected with the same
+`LocalProjection`; each fix is matched to the route (`match_to_route`) and the map around it is
+drawn heading-up with the logged yaw.
+
 Image convention (used by rendering and by augmentation): uint8 [2, H, W]; channel 0 every road,
 channel 1 the route, 255 on black. The car is at the image centre, facing up: row r, column c
 shows the point x = (cy - r) * res metres ahead and y = (cx - c) * res metres to the left, with
@@ -7,6 +12,11 @@ shows the point x = (cy - r) * res metres ahead and y = (cx - c) * res metres to
 """
 
 from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -27,3 +37,123 @@ def metres_to_pixels(
     """Sensor-frame (x forward, y left) metres -> fractional pixel (row, col)."""
     cy, cx = (shape[0] - 1) / 2, (shape[1] - 1) / 2
     return cy - np.asarray(x) / resolution, cx - np.asarray(y) / resolution
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Map image: `size` pixels square covering `extent` metres (default 64 px, 80 m: 1.25 m/px).
+
+    Roads are drawn `road_width` metres wide (at least one pixel) whatever their OSM width, so
+    that the image shows the network, not carriageway detail the GPS noise would blur anyway.
+    """
+
+    size: int = 64
+    extent: float = 80.0
+    road_width: float = 3.0
+    route_width: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.size < 8 or self.extent <= 0:
+            raise ValueError(f"MapConfig needs size >= 8 and extent > 0: {self}")
+
+    @property
+    def resolution(self) -> float:
+        """Metres per pixel."""
+        return self.extent / self.size
+
+
+def match_to_route(fixes: np.ndarray, route: np.ndarray, window: float = 60.0) -> np.ndarray:
+    """Arc length (m) along the route polyline [R, 2] of the closest point to each fix [F, 2].
+
+    Fixes are taken in driving order: after the first (matched over the whole route), each one is
+    matched within `window` metres before or after the previous match, so a route that passes the
+    same place twice is followed, not jumped. Non-finite fixes keep the previous match.
+    """
+    seg_a, seg_b = route[:-1], route[1:]
+    seg_len = np.linalg.norm(seg_b - seg_a, axis=1)
+    start = np.concatenate([[0.0], np.cumsum(seg_len)])[:-1]
+    out = np.zeros(len(fixes))
+    prev = None
+    for i, p in enumerate(np.asarray(fixes, dtype=np.float64)):
+        if not np.isfinite(p).all():
+            out[i] = 0.0 if prev is None else prev
+            continue
+        d = seg_b - seg_a
+        t = np.clip(((p - seg_a) * d).sum(1) / np.maximum(seg_len**2, 1e-12), 0.0, 1.0)
+        dist = np.linalg.norm(seg_a + t[:, None] * d - p, axis=1)
+        s = start + t * seg_len
+        if prev is not None:
+            dist = np.where(np.abs(s - prev) <= window, dist, np.inf)
+        prev = float(s[np.argmin(dist)])
+        out[i] = prev
+    return out
+
+
+def render_map(
+    roads: Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
+) -> np.ndarray:
+    """Heading-up image uint8 [2, size, size] around `position` (east, north m), facing yaw (0 east, CCW).
+
+    `roads` and `route` are polylines in the same metres; see the module docstring for the frame.
+    """
+    from PIL import Image, ImageDraw
+
+    shape = (config.size, config.size)
+    c, s = math.cos(yaw), math.sin(yaw)
+    reach = config.extent * 0.75  # beyond the image corners (extent / sqrt(2))
+
+    def pixels(xy: np.ndarray) -> list[tuple[float, float]]:
+        d = xy - position
+        rows, cols = metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, config.resolution)
+        return list(zip(cols.tolist(), rows.tolist()))
+
+    out = np.zeros((2, *shape), dtype=np.uint8)
+    for channel, lines, width in ((ROAD_CHANNEL, roads, config.road_width), (ROUTE_CHANNEL, [] if route is None else [route], config.route_width)):
+        image = Image.new("L", (config.size, config.size), 0)
+        draw = ImageDraw.Draw(image)
+        px = 2 * max(0, round((width / config.resolution - 1) / 2)) + 1  # odd: centred on the line
+        for line in lines:
+            if len(line) >= 2 and np.min(np.abs(line - position).max(axis=1)) <= reach + _longest_segment(line):
+                draw.line(pixels(line), fill=255, width=px, joint="curve")
+        out[channel] = np.asarray(image)
+    return out
+
+
+def _longest_segment(line: np.ndarray) -> float:
+    return float(np.abs(np.diff(line, axis=0)).max())
+
+
+class RouteMapper:
+    """Route maps for the frames of a drive: its map.osm, route.json and logged GPS and yaw."""
+
+    def __init__(self, map_path: str | os.PathLike, route_latlon: np.ndarray, config: MapConfig = MapConfig()) -> None:
+        from lidarnav.data.osm import read_osm
+
+        self.network = read_osm(map_path)
+        self.config = config
+        proj = self.network.projection
+        self.roads = [road.xy for road in self.network.roads]
+        self.route = np.stack(proj.to_xy(route_latlon[:, 0], route_latlon[:, 1]), axis=1)
+
+    def fixes(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+        """GPS fixes (degrees) -> [F, 2] east/north metres in the map's frame."""
+        return np.stack(self.network.projection.to_xy(lat, lon), axis=1)
+
+    def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray, behind: float = 20.0) -> np.ndarray:
+        """Maps uint8 [F, 2, size, size] for fixes in driving order (lat, lon degrees; yaw rad).
+
+        The route channel shows the route from `behind` metres before the matched point onwards,
+        so the part already driven does not compete with the way ahead.
+        """
+        xy = self.fixes(lat, lon)
+        progress = match_to_route(xy, self.route)
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
+        out = np.zeros((len(xy), 2, self.config.size, self.config.size), dtype=np.uint8)
+        for i, (p, s, h) in enumerate(zip(xy, progress, yaw)):
+            if not (np.isfinite(p).all() and np.isfinite(h)):
+                continue  # no fix: a black map, as when GPS is lost
+            cut = s - behind
+            start = [np.interp(cut, arc, self.route[:, 0]), np.interp(cut, arc, self.route[:, 1])]
+            route = np.concatenate([[start], self.route[arc > cut]])
+            out[i] = render_map(self.roads, route, p, float(h), self.config)
+        return out

@@ -1,0 +1,82 @@
+"""Route maps: heading-up geometry, route matching, and rendering over a real OSM street network."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lidarnav.data.routemap import ROAD_CHANNEL, ROUTE_CHANNEL, MapConfig, RouteMapper, match_to_route, pixels_to_metres, render_map
+
+KREMS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm" / "krems.osm.pbf"
+CFG = MapConfig(size=64, extent=80.0)
+
+
+def test_pixel_convention_round_trip():
+    rows, cols = np.mgrid[0:64, 0:64]
+    x, y = pixels_to_metres(rows, cols, (64, 64), 1.25)
+    assert x[0, 0] == pytest.approx(31.5 * 1.25) and y[0, 0] == pytest.approx(31.5 * 1.25)  # top left: ahead, left
+    assert x[63, 63] == pytest.approx(-31.5 * 1.25) and y[63, 63] == pytest.approx(-31.5 * 1.25)
+
+
+def test_heading_up_rendering():
+    road = np.array([[100.0, 200.0], [100.0, 260.0]])  # a road running north from the car
+    car = np.array([100.0, 200.0])
+    facing_north = render_map([road], None, car, math.pi / 2, CFG)[ROAD_CHANNEL]
+    cols = np.flatnonzero(facing_north[10])  # 25 m ahead
+    assert len(cols) and abs(cols.mean() - 31.5) <= 1.5  # straight up the middle
+    assert facing_north[50].max() == 0  # nothing behind the car
+    facing_east = render_map([road], None, car, 0.0, CFG)[ROAD_CHANNEL]
+    rows = np.flatnonzero(facing_east[:, 10])  # column 10: 27 m to the left
+    assert len(rows) and abs(rows.mean() - 31.5) <= 1.5
+    assert facing_east[:, 54].max() == 0  # nothing to the right
+    both = render_map([road], road, car, math.pi / 2, CFG)
+    assert np.array_equal(both[ROAD_CHANNEL], both[ROUTE_CHANNEL])
+
+
+def test_match_to_route_follows_driving_order():
+    route = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 50.0]])
+    assert match_to_route(np.array([[30.0, 2.0]]), route) == pytest.approx([30.0])
+    assert match_to_route(np.array([[101.0, 20.0]]), route) == pytest.approx([120.0])
+    # out and back along the same street: sequential fixes follow the drive, not the nearest leg
+    there_and_back = np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 0.5]])
+    fixes = np.array([[10.0 * k, 0.2] for k in range(11)] + [[100.0 - 10.0 * k, 0.3] for k in range(1, 11)])
+    s = match_to_route(fixes, there_and_back, window=30.0)
+    assert np.all(np.diff(s) > 0) and s[-1] == pytest.approx(200.0, abs=0.5)
+    assert np.isnan(match_to_route(np.array([[np.nan, 0.0]]), route)).sum() == 0
+
+
+def test_route_maps_over_krems():
+    if not KREMS.exists():
+        pytest.skip(f"OSM data not present: {KREMS}")
+    pytest.importorskip("osmium")
+    import networkx as nx
+
+    from lidarnav.data.osm import read_osm
+
+    net = read_osm(KREMS)
+    graph = net.graph()
+    big = max(nx.strongly_connected_components(graph), key=len)
+    nodes = sorted(big)
+    path = nx.shortest_path(graph, nodes[0], nodes[len(nodes) // 2], weight="length")
+    xy = np.concatenate([min(graph[u][v].values(), key=lambda e: e["length"])["geometry"] for u, v in zip(path[:-1], path[1:])])
+    lat, lon = net.projection.to_latlon(xy[:, 0], xy[:, 1])
+    route_latlon = np.stack([lat, lon], axis=1)
+    mapper = RouteMapper(KREMS, route_latlon, CFG)
+    # drive along the route: fixes at its vertices, yaw along the next segment
+    idx = np.arange(0, len(xy) - 1, max(1, (len(xy) - 1) // 8))
+    heading = np.arctan2(*(xy[idx + 1] - xy[idx])[:, ::-1].T)
+    maps = mapper.render(lat[idx], lon[idx], heading)
+    assert maps.shape == (len(idx), 2, 64, 64) and maps.dtype == np.uint8
+    centre = maps[:, :, 30:34, 30:34]
+    assert np.all(centre[:, ROAD_CHANNEL].max(axis=(1, 2)) == 255)  # the car is on a road
+    assert np.all(centre[:, ROUTE_CHANNEL].max(axis=(1, 2)) == 255)  # and on its route
+    on_route = maps[:, ROUTE_CHANNEL] > 0
+    assert (maps[:, ROAD_CHANNEL][on_route] > 0).mean() > 0.95  # the route is drawn over roads
+    assert maps[:, ROAD_CHANNEL].mean() > maps[:, ROUTE_CHANNEL].mean()  # more roads than route
+    # the route ahead leaves the image forwards more than backwards (the driven part is cut)
+    ahead = maps[:, ROUTE_CHANNEL, :28].sum()
+    behind = maps[:, ROUTE_CHANNEL, 36:].sum()
+    assert ahead > behind
