@@ -11,6 +11,7 @@ import sys
 # optional dependency only breaks its own sub-command.
 COMMANDS = [
     ("lidarnav.commands", "add_info"),
+    ("lidarnav.sim.simulate", "add_simulate"),
 ]
 
 

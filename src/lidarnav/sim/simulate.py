@@ -1,0 +1,135 @@
+"""`lidarnav simulate`: drive the expert through a town and log the drive as a real car would.
+
+The town is a procedural one (an integer seed) or an OSM file. The world mesh is built from it,
+the expert drives a random route through its road graph, and every 10 Hz frame is written
+through `DriveWriter` (KITTI raw layout, map.osm, route.json, maneuvers.txt): the LiDAR scan,
+the OXTS packet from the simulated INS and GPS, and the expert's maneuver label. Nothing of the
+simulator's internal state goes into the log. A top-down PNG of the town with the driven path
+is written beside the drive.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lidarnav.data.drive import DriveWriter
+from lidarnav.data.osm import read_osm
+from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
+from lidarnav.sim.lidar import LidarConfig, LidarSensor
+from lidarnav.sim.sensors import CoarseGps, OxtsSensor
+from lidarnav.sim.vehicle import Vehicle, VehicleParams
+from lidarnav.sim.world import build_world, plot_topdown
+
+START_TIME = 1_622_548_800.0  # 2021-06-01 12:00:00 UTC, the first frame's timestamp
+
+
+@dataclass(frozen=True)
+class SimulationSummary:
+    """What a simulated drive holds: frames, metres driven, seconds simulated, maneuver counts."""
+
+    frames: int
+    distance_m: float
+    duration_s: float
+    maneuvers: dict[str, int]
+    out: Path
+
+
+def _as_osm_xml(source: Path, target: Path) -> Path:
+    """Copy any OSM format libosmium reads (.pbf, .osm.gz, .osm.bz2, .osm) to plain OSM XML."""
+    import osmium
+
+    tmp = target.with_name(target.name + ".tmp.osm")
+    writer = osmium.SimpleWriter(str(tmp))
+    try:
+        for obj in osmium.FileProcessor(str(source)):
+            writer.add(obj)
+    except RuntimeError as e:
+        raise ValueError(f"cannot read OSM file {source}: {e}") from e
+    finally:
+        writer.close()
+    os.replace(tmp, target)
+    return target
+
+
+def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int = 0,
+                   lidar_config: LidarConfig = LidarConfig(),
+                   driver_params: DriverParams = DriverParams(),
+                   progress: bool = True) -> SimulationSummary:
+    """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
+
+    The drive ends early when the route does (a one-way trap in a real map); the summary says
+    how far it went. `seed` fixes the world details, the route, the driver's wander and all
+    sensor noise: the same arguments give the same bits.
+    """
+    from tqdm import tqdm
+
+    from lidarnav.sim.town import write_town
+
+    if not km > 0:
+        raise ValueError(f"km must be positive, got {km}")
+    out = Path(out)
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
+    rng_route, rng_driver, rng_imu, rng_gps, rng_lidar = streams
+    with tempfile.TemporaryDirectory() as tmp:
+        if isinstance(town, int) or str(town).lstrip("-").isdigit():
+            osm = write_town(Path(tmp) / "town.osm", int(town), "train")
+        else:
+            source = Path(town)
+            if not source.is_file():
+                raise FileNotFoundError(source)
+            osm = source if source.suffix == ".osm" else _as_osm_xml(source, Path(tmp) / "town.osm")
+        net = read_osm(osm)
+        world = build_world(net, seed=seed)
+        graph = net.graph()
+        path = lane_path(graph, random_route(graph, rng_route, 1000.0 * km + 2 * driver_params.max_lookahead))
+        route_lat, route_lon = net.projection.to_latlon(path.centreline[:, 0], path.centreline[:, 1])
+        writer = DriveWriter(out, map_osm=osm, route_latlon=np.stack([route_lat, route_lon], 1))
+    lidar = LidarSensor(world, lidar_config)
+    params = VehicleParams()
+    driver = ExpertDriver(path, rng_driver, driver_params)
+    (x0, y0), yaw0 = path.at(0.0)
+    car = Vehicle(params, x=float(x0), y=float(y0), yaw=yaw0)
+    ins = OxtsSensor(net.projection, rng_imu, gps=CoarseGps(rng_gps))
+    counts: dict[str, int] = {}
+    driven = []
+    goal = min(1000.0 * km, path.length - driver_params.max_lookahead)
+    with tqdm(total=round(goal), unit="m", desc="simulate", disable=not progress) as bar:
+        while car.state.distance < goal and not driver.finished:
+            state = car.state
+            cmd = driver.act(state)
+            half = params.wheelbase / 2.0  # the sensor stands above the car's centre
+            cx, cy = state.x + half * math.cos(state.yaw), state.y + half * math.sin(state.yaw)
+            pose = world.pose_on_ground(cx, cy, state.yaw)
+            scan = lidar.scan(pose, rng_lidar)
+            packet = ins.packet(state, z=pose[2], roll=pose[5], pitch=pose[4])
+            writer.write_frame(scan, packet, START_TIME + state.t, maneuver=cmd.maneuver)
+            counts[cmd.maneuver] = counts.get(cmd.maneuver, 0) + 1
+            driven.append((cx, cy))
+            car.step(cmd.curvature, cmd.speed)
+            bar.update(min(round(car.state.distance), bar.total) - bar.n)
+    plot_topdown(world, np.array(driven), out / "town.png")
+    return SimulationSummary(len(writer), car.state.distance, car.state.t, counts, out)
+
+
+def _run(args: argparse.Namespace) -> int:
+    s = simulate_drive(args.town, args.out, args.km, args.seed)
+    share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
+    print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
+          f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
+    return 0
+
+
+def add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="drive the expert through a town, write a KITTI-layout drive")
+    p.add_argument("--town", required=True, help="procedural town seed (integer) or an OSM file")
+    p.add_argument("--km", type=float, required=True, help="kilometres to drive")
+    p.add_argument("--out", required=True, help="drive folder to create")
+    p.add_argument("--seed", type=int, default=0, help="world details, route, driver and sensor noise")
+    p.set_defaults(func=_run)

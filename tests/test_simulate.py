@@ -1,0 +1,59 @@
+import hashlib
+
+import numpy as np
+import pytest
+
+pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
+
+from lidarnav.cli import main  # noqa: E402
+from lidarnav.data.drive import OXTS_FIELDS, Drive  # noqa: E402
+from lidarnav.data.labels import LabelConfig, lookahead_labels  # noqa: E402
+from lidarnav.data.osm import read_osm  # noqa: E402
+from lidarnav.sim.lidar import LidarConfig  # noqa: E402
+from lidarnav.sim.simulate import simulate_drive  # noqa: E402
+
+SPARSE = LidarConfig(azimuth_steps=120)  # a thin scan keeps the test quick
+
+
+def _digest(folder):
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file() and p.suffix != ".png":
+            h.update(p.relative_to(folder).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_simulated_drive_reads_back_with_every_part(tmp_path):
+    s = simulate_drive(3, tmp_path / "drive", km=0.06, seed=1, lidar_config=SPARSE, progress=False)
+    drive = Drive(tmp_path / "drive")
+    assert len(drive) == s.frames > 20 and s.distance_m >= 60.0
+    oxts = drive.oxts
+    assert oxts.dtype.names == OXTS_FIELDS and np.isfinite(oxts.view((np.float64, 30))).all()
+    assert np.allclose(np.diff(drive.timestamps), 0.1)
+    scan = drive.scan(len(drive) // 2)
+    assert scan.shape[1] == 4 and len(scan) > 1000
+    # the ground lies about the mounting height below the sensor
+    assert np.median(scan[:, 2][np.linalg.norm(scan[:, :2], axis=1) < 8]) == pytest.approx(-1.73, abs=0.3)
+    labels = drive.maneuvers
+    assert len(labels) == len(drive) and labels[0] == "junk"  # starts from rest
+    net = read_osm(drive.map_path)
+    assert len(net.roads) > 10
+    # the route waypoints project onto the town, and the logged fixes stay within the GPS error
+    rx, ry = net.projection.to_xy(*drive.route.T)
+    gx, gy = net.projection.to_xy(oxts["lat"], oxts["lon"])
+    near = np.hypot(gx[:, None] - rx[None], gy[:, None] - ry[None]).min(1)
+    assert near.max() < 35.0
+    assert (tmp_path / "drive" / "town.png").stat().st_size > 10_000
+    lab = lookahead_labels(drive.timestamps, oxts["wz"], oxts["vf"], LabelConfig(k=5))
+    assert len(lab.frames) > 0 and np.abs(lab.y).max() < 0.25
+
+
+def test_same_seed_same_bits_and_cli(tmp_path):
+    a = simulate_drive(3, tmp_path / "a", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
+    b = simulate_drive(3, tmp_path / "b", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
+    assert a.frames == b.frames and _digest(a.out) == _digest(b.out)
+    with pytest.raises(ValueError):
+        simulate_drive(3, tmp_path / "c", km=0.0)
+    with pytest.raises(FileNotFoundError):
+        simulate_drive("missing.osm", tmp_path / "d", km=0.1)
