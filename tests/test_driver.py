@@ -125,3 +125,13 @@ def test_bad_routes_raise():
         lane_path(g, [1, 2])
     with pytest.raises(ValueError, match="loop"):
         random_route(g, np.random.default_rng(0), 100.0)
+
+
+def test_random_route_skips_closed_loop_roads():
+    roads = [_road(1, [1, 2], [(0, 0), (100, 0)]), _road(2, [2, 3], [(100, 0), (100, 100)]),
+             _road(3, [3, 1], [(100, 100), (0, 0)]),
+             _road(4, [1, 91, 92, 1], [(0, 0), (-30, 10), (-30, -10), (0, 0)])]  # a closed way
+    g = RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
+    assert g.has_edge(1, 1)
+    route = random_route(g, np.random.default_rng(0), 1000.0)
+    assert all(a != b for a, b in zip(route[:-1], route[1:]))

@@ -202,7 +202,9 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
     """
     import networkx as nx
 
-    core = nx.k_core(nx.Graph(graph.to_undirected()), 2)
+    simple = nx.Graph(graph.to_undirected())
+    simple.remove_edges_from(list(nx.selfloop_edges(simple)))  # closed ways (a loop road)
+    core = nx.k_core(simple, 2)
     if core.number_of_nodes() == 0:
         raise ValueError("the road graph has no loop to drive around")
     allowed = set(core.nodes)
@@ -212,7 +214,7 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
         raise ValueError(f"start node {node} is on a dead-end branch")
     route, total, prev = [node], 0.0, None
     while total < length_m:
-        options = sorted(v for v in graph.successors(node) if v in allowed and v != prev)
+        options = sorted(v for v in graph.successors(node) if v in allowed and v not in (prev, node))
         if not options:
             break
         nxt = options[int(rng.integers(len(options)))]
