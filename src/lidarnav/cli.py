@@ -12,6 +12,7 @@ import sys
 COMMANDS = [
     ("lidarnav.commands", "add_info"),
     ("lidarnav.sim.simulate", "add_simulate"),
+    ("lidarnav.data.dataset", "add_prepare"),
 ]
 
 

@@ -215,7 +215,7 @@ class Drive:
                 try:
                     rows[i] = self._read_oxts(i)
                 except BadFrameError as err:
-                    self._report(err)
+                    self.report(err)
             self._oxts = rows
         return self._oxts
 
@@ -242,11 +242,12 @@ class Drive:
             try:
                 scan = self.scan(i)
             except BadFrameError as err:
-                self._report(err)
+                self.report(err)
                 continue
             yield Frame(i, float(times[i]), scan, oxts[i])
 
-    def _report(self, err: BadFrameError) -> None:
+    def report(self, err: BadFrameError) -> None:
+        """Record a bad frame (also for checks made downstream) and log it; it is skipped from now on."""
         self.bad_frames[err.index] = err.reason
         log.warning("%s: skipping %s", self.path.name, err)
 

@@ -80,3 +80,16 @@ def lookahead_labels(
     # d is strictly increasing over moving frames, as np.interp needs.
     y = np.interp(ahead[keep], d, y_now) if keep.any() else np.zeros((0, config.k))
     return Labels(frames[keep], d[keep], y.reshape(-1, config.k))
+
+
+def derive_maneuvers(y: np.ndarray, turn_curvature: float = 1.0 / 30.0) -> np.ndarray:
+    """Maneuver codes (indices into drive.MANEUVERS) for drives without maneuvers.txt.
+
+    A frame is a turn when any lookahead label bends more than `turn_curvature` (default a
+    30 m radius, sharper than any lane-keeping curve of a town street), else lane-stable.
+    Junk cannot be told from the IMU; only a drive's own labels mark it.
+    """
+    from lidarnav.data.drive import MANEUVERS
+
+    turn = np.abs(np.asarray(y)).max(axis=1) > turn_curvature if len(y) else np.zeros(0, bool)
+    return np.where(turn, MANEUVERS.index("turn"), MANEUVERS.index("lane_stable")).astype(np.int8)

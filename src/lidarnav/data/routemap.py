@@ -134,26 +134,32 @@ class RouteMapper:
         proj = self.network.projection
         self.roads = [road.xy for road in self.network.roads]
         self.route = np.stack(proj.to_xy(route_latlon[:, 0], route_latlon[:, 1]), axis=1)
+        self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
 
     def fixes(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
-        """GPS fixes (degrees) -> [F, 2] east/north metres in the map's frame."""
-        return np.stack(self.network.projection.to_xy(lat, lon), axis=1)
+        """GPS fixes (degrees) -> [..., 2] east/north metres in the map's frame."""
+        return np.stack(self.network.projection.to_xy(lat, lon), axis=-1)
 
-    def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray, behind: float = 20.0) -> np.ndarray:
-        """Maps uint8 [F, 2, size, size] for fixes in driving order (lat, lon degrees; yaw rad).
+    def match(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+        """Arc length (m) along the route of GPS fixes in driving order (see match_to_route)."""
+        return match_to_route(self.fixes(lat, lon), self.route)
+
+    def render_frame(self, lat: float, lon: float, yaw: float, progress: float, behind: float = 20.0) -> np.ndarray:
+        """The map uint8 [2, size, size] of one fix (degrees), heading yaw (rad) and route progress (m).
 
         The route channel shows the route from `behind` metres before the matched point onwards,
-        so the part already driven does not compete with the way ahead.
+        so the part already driven does not compete with the way ahead. A frame without a GPS
+        fix or heading gets a black map, as when GPS is lost.
         """
-        xy = self.fixes(lat, lon)
-        progress = match_to_route(xy, self.route)
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
-        out = np.zeros((len(xy), 2, self.config.size, self.config.size), dtype=np.uint8)
-        for i, (p, s, h) in enumerate(zip(xy, progress, yaw)):
-            if not (np.isfinite(p).all() and np.isfinite(h)):
-                continue  # no fix: a black map, as when GPS is lost
-            cut = s - behind
-            start = [np.interp(cut, arc, self.route[:, 0]), np.interp(cut, arc, self.route[:, 1])]
-            route = np.concatenate([[start], self.route[arc > cut]])
-            out[i] = render_map(self.roads, route, p, float(h), self.config)
-        return out
+        p = self.fixes(lat, lon)[()]
+        if not (np.isfinite(p).all() and np.isfinite(yaw)):
+            return np.zeros((2, self.config.size, self.config.size), dtype=np.uint8)
+        cut = progress - behind
+        start = [np.interp(cut, self._arc, self.route[:, 0]), np.interp(cut, self._arc, self.route[:, 1])]
+        route = np.concatenate([[start], self.route[self._arc > cut]])
+        return render_map(self.roads, route, p, float(yaw), self.config)
+
+    def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+        """Maps uint8 [F, 2, size, size] for fixes in driving order (lat, lon degrees; yaw rad)."""
+        progress = self.match(lat, lon)
+        return np.stack([self.render_frame(*args) for args in zip(lat, lon, yaw, progress)])

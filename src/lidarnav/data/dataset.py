@@ -1,0 +1,309 @@
+"""The sample cache: drives prepared once into compact shards, read by training as a torch Dataset.
+
+`prepare(drives, out)` (the `lidarnav prepare` command) turns each drive's labelled frames
+into samples: voxel coords (int16, at `voxel_size`), voxel features (mean point x y z
+reflectance, float16 by default), the lookahead labels y_0..y_{K-1} (float32), the maneuver code
+(int8, index into MANEUVERS) and, when the drive has map.osm and route.json, the route map
+(uint8 [2, S, S]). Layout::
+
+    CACHE/cache.json                 the PrepareConfig it was built with
+    CACHE/shards/<drive>-<j>/        one shard: up to shard_size consecutive samples of a drive
+        coords.npy feats.npy         all samples' voxels, concatenated
+        offsets.npy                  int64 [n + 1]: sample i is rows offsets[i]:offsets[i+1]
+        y.npy maneuver.npy frame.npy [n, K], [n], [n]
+        map.npy                      uint8 [n, 2, S, S], only for drives with a map
+        bad_frames.json              frames of the shard's range reported and skipped
+
+A shard is written in a temporary folder and renamed into place, so a killed run leaves only
+whole shards, and a rerun skips them (resumable). `SampleCache` memory-maps the shards.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from lidarnav.data.augment import AugmentConfig, Augmenter
+from lidarnav.data.drive import MANEUVERS, BadFrameError, Drive
+from lidarnav.data.labels import LabelConfig, derive_maneuvers, lookahead_labels
+from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
+from lidarnav.data.routemap import MapConfig, RouteMapper
+from lidarnav.sparse import SparseTensor, sparse_collate
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "cache.json"
+SHARDS = "shards"
+_INT16 = np.iinfo(np.int16)
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """How samples are made; stored in the cache and checked when a run resumes."""
+
+    voxel_size: float = VOXEL_SIZE
+    min_range: float = MIN_RANGE
+    labels: LabelConfig = field(default_factory=LabelConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    feats_dtype: str = "float16"
+    shard_size: int = 256
+    turn_curvature: float = 1.0 / 30.0  # for drives without maneuvers.txt (derive_maneuvers)
+
+    def __post_init__(self) -> None:
+        if self.feats_dtype not in ("float16", "float32"):
+            raise ValueError(f"feats_dtype must be float16 or float32, got {self.feats_dtype!r}")
+        if self.shard_size < 1:
+            raise ValueError(f"shard_size must be >= 1, got {self.shard_size}")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> PrepareConfig:
+        return cls(**{**data, "labels": LabelConfig(**data["labels"]), "map": MapConfig(**data["map"])})
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def _save_shard(path: Path, arrays: dict[str, np.ndarray], bad: dict[int, str]) -> None:
+    tmp = path.with_name("." + path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)  # left by a killed run
+    tmp.mkdir(parents=True)
+    for name, array in arrays.items():
+        np.save(tmp / f"{name}.npy", array)
+    (tmp / "bad_frames.json").write_text(json.dumps({str(k): v for k, v in sorted(bad.items())}))
+    os.replace(tmp, path)
+
+
+def _open_config(out: Path, config: PrepareConfig) -> None:
+    path = out / CONFIG_FILE
+    if path.exists():
+        found = json.loads(path.read_text())
+        if found != config.to_json():
+            raise ValueError(f"{out} was prepared with other settings ({found}); use a new --out or the same settings")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(CONFIG_FILE + ".tmp")
+    tmp.write_text(json.dumps(config.to_json(), indent=1))
+    os.replace(tmp, path)
+
+
+def _drive_plan(drive: Drive, config: PrepareConfig):
+    """Labelled frames, their labels and maneuver codes, and the route mapper (or None)."""
+    oxts = drive.oxts
+    labels = lookahead_labels(drive.oxts_timestamps, oxts["wz"], oxts["vf"], config.labels)
+    names = drive.maneuvers
+    if names is None:
+        maneuvers = derive_maneuvers(labels.y, config.turn_curvature)
+    else:
+        maneuvers = np.array([MANEUVERS.index(names[i]) for i in labels.frames], dtype=np.int8)
+    mapper = None
+    if drive.map_path is not None and drive.route is not None:
+        mapper = RouteMapper(drive.map_path, drive.route, config.map)
+    else:
+        log.warning("%s has no %s: its samples carry no route map (LiDAR-only models only)",
+                    drive.name, "map.osm" if drive.map_path is None else "route.json")
+    return labels, maneuvers, mapper
+
+
+def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config: PrepareConfig = PrepareConfig()) -> dict:
+    """Prepare drives into the cache at `out` (see the module docstring); returns a summary.
+
+    Bad frames are reported (logged, and listed per shard) and skipped. Shards already in the
+    cache are kept, so an interrupted run picks up where it stopped.
+    """
+    out = Path(out)
+    names = [Path(d).name for d in drives]
+    if len(set(names)) != len(names):
+        raise ValueError(f"drives must have distinct folder names, got {names}")
+    _open_config(out, config)
+    (out / SHARDS).mkdir(exist_ok=True)
+    plans = []
+    for path in drives:
+        drive = Drive(path)
+        plans.append((drive, *_drive_plan(drive, config)))
+    summary = {"samples": 0, "bad_frames": {}, "shards_written": 0, "shards_kept": 0}
+    total = sum(len(plan[1].frames) for plan in plans)
+    feats_dtype = np.dtype(config.feats_dtype)
+    with tqdm(total=total, desc="prepare", unit="frame") as bar:
+        for drive, labels, maneuvers, mapper in plans:
+            progress = mapper.match(drive.oxts["lat"][labels.frames], drive.oxts["lon"][labels.frames]) if mapper else None
+            for start in range(0, len(labels.frames), config.shard_size):
+                rows = np.arange(start, min(start + config.shard_size, len(labels.frames)))
+                shard = out / SHARDS / f"{drive.name}-{start // config.shard_size:05d}"
+                if shard.exists():
+                    summary["shards_kept"] += 1
+                    summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))
+                    bar.update(len(rows))
+                    continue
+                row_of = {int(labels.frames[r]): r for r in rows}
+                coords, feats, kept, maps = [], [], [], []
+                for frame in drive.frames(labels.frames[rows]):
+                    c, f = prepare_points(frame.scan, config.voxel_size, config.min_range)
+                    if len(c) == 0:
+                        drive.report(BadFrameError(frame.index, f"no points beyond {config.min_range} m"))
+                        continue
+                    if c.abs().max() > _INT16.max:
+                        raise ValueError(f"{drive.name} frame {frame.index}: voxel coords exceed int16; points over {_INT16.max * config.voxel_size:.0f} m away")
+                    r = row_of[frame.index]
+                    coords.append(c.numpy().astype(np.int16))
+                    feats.append(f.numpy().astype(feats_dtype))
+                    kept.append(r)
+                    if mapper is not None:
+                        ox = frame.oxts
+                        maps.append(mapper.render_frame(ox["lat"], ox["lon"], ox["yaw"], progress[r]))
+                    bar.update(1)
+                bar.update(len(rows) - len(kept))
+                arrays = {
+                    "coords": np.concatenate(coords) if coords else np.zeros((0, 3), np.int16),
+                    "feats": np.concatenate(feats) if feats else np.zeros((0, 4), feats_dtype),
+                    "offsets": np.concatenate([[0], np.cumsum([len(c) for c in coords])]).astype(np.int64),
+                    "y": labels.y[kept].astype(np.float32).reshape(-1, config.labels.k),
+                    "maneuver": maneuvers[kept].astype(np.int8),
+                    "frame": labels.frames[kept].astype(np.int32),
+                }
+                if mapper is not None:
+                    arrays["map"] = np.stack(maps) if maps else np.zeros((0, 2, config.map.size, config.map.size), np.uint8)
+                bad = {i: reason for i, reason in drive.bad_frames.items() if i in row_of}
+                _save_shard(shard, arrays, bad)
+                summary["shards_written"] += 1
+                summary["samples"] += len(kept)
+            if drive.bad_frames:
+                summary["bad_frames"][drive.name] = dict(sorted(drive.bad_frames.items()))
+    return summary
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+class SampleCache(torch.utils.data.Dataset):
+    """The samples of a cache as dicts: coords int32 [M, 3], feats float32 [M, C], y float32 [K],
+    maneuver int64 [], frame int64 [], drive str, and map uint8 [2, S, S] when the drive had one.
+
+    `maneuvers` keeps only samples of those labels (LiDAR-only models train on lane_stable).
+    With `augment`, items are augmented (augment.py) by a generator seeded from (seed, epoch,
+    index), so every worker and every rerun draws the same; call `set_epoch` between epochs.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike,
+        augment: AugmentConfig | None = None,
+        seed: int = 0,
+        maneuvers: Sequence[str] | None = None,
+    ) -> None:
+        self.root = Path(root)
+        path = self.root / CONFIG_FILE
+        if not path.exists():
+            raise ValueError(f"{self.root} is not a sample cache (no {CONFIG_FILE}); run `lidarnav prepare` first")
+        self.config = PrepareConfig.from_json(json.loads(path.read_text()))
+        self.shards = sorted(p for p in (self.root / SHARDS).iterdir() if p.is_dir() and not p.name.startswith("."))
+        wanted = None if maneuvers is None else {MANEUVERS.index(m) for m in maneuvers}
+        index = []
+        for s, shard in enumerate(self.shards):
+            codes = np.load(shard / "maneuver.npy")
+            index.extend((s, i) for i in range(len(codes)) if wanted is None or int(codes[i]) in wanted)
+        self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
+        self.seed = seed
+        self.epoch = 0
+        self.augmenter = None
+        if augment is not None:
+            self.augmenter = Augmenter(self.config.voxel_size, self.config.labels.offsets, self.config.map.resolution, augment)
+        self._arrays: dict[int, dict[str, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw new augmentations for the next epoch."""
+        self.epoch = epoch
+
+    def _shard(self, s: int) -> dict[str, np.ndarray]:
+        if s not in self._arrays:  # opened lazily, so each DataLoader worker maps its own
+            self._arrays[s] = {p.stem: np.load(p, mmap_mode="r") for p in self.shards[s].glob("*.npy")}
+        return self._arrays[s]
+
+    def __getitem__(self, i: int) -> dict:
+        s, j = (int(v) for v in self.index[i])
+        arrays = self._shard(s)
+        a, b = arrays["offsets"][j], arrays["offsets"][j + 1]
+        sample = {
+            "coords": torch.from_numpy(arrays["coords"][a:b].astype(np.int32)),
+            "feats": torch.from_numpy(arrays["feats"][a:b].astype(np.float32)),
+            "y": torch.from_numpy(np.array(arrays["y"][j], dtype=np.float32)),
+            "maneuver": torch.tensor(int(arrays["maneuver"][j])),
+            "frame": torch.tensor(int(arrays["frame"][j])),
+            "drive": self.shards[s].name.rsplit("-", 1)[0],
+        }
+        if "map" in arrays:
+            sample["map"] = torch.from_numpy(np.array(arrays["map"][j]))
+        if self.augmenter is not None:
+            sample = self.augmenter(sample, np.random.default_rng([self.seed, self.epoch, i]))
+        return sample
+
+
+def collate(batch: Sequence[dict]) -> dict:
+    """Batch samples: lidar = SparseTensor (batch index first), y [B, K], maneuver [B], frame [B],
+    drive (list), and map float32 [B, 2, S, S] in [0, 1] when every sample has one."""
+    with_map = sum("map" in s for s in batch)
+    if with_map not in (0, len(batch)):
+        raise ValueError(f"{with_map} of {len(batch)} samples have a map; prepare map and map-less drives into separate caches")
+    out = {
+        "lidar": sparse_collate([s["coords"] for s in batch], [s["feats"] for s in batch]),
+        "y": torch.stack([s["y"] for s in batch]),
+        "maneuver": torch.stack([s["maneuver"] for s in batch]),
+        "frame": torch.stack([s["frame"] for s in batch]),
+        "drive": [s["drive"] for s in batch],
+    }
+    if with_map:
+        out["map"] = torch.stack([s["map"] for s in batch]).to(torch.float32) / 255.0
+    return out
+
+
+# ---------------------------------------------------------------------------- command line
+
+
+def _prepare_command(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    config = PrepareConfig(
+        voxel_size=args.voxel_size,
+        min_range=args.min_range,
+        labels=LabelConfig(k=args.k, spacing=args.spacing, min_speed=args.min_speed),
+        map=MapConfig(size=args.map_size, extent=args.map_extent),
+        feats_dtype=args.feats_dtype,
+        shard_size=args.shard_size,
+    )
+    summary = prepare(args.drives, args.out, config)
+    bad = sum(len(v) for v in summary["bad_frames"].values())
+    print(f"{summary['samples']} samples in {args.out} ({summary['shards_written']} shards written, "
+          f"{summary['shards_kept']} kept); {bad} bad frames skipped")
+    return 0
+
+
+def add_prepare(sub: argparse._SubParsersAction) -> None:
+    """The `lidarnav prepare` sub-command."""
+    p = sub.add_parser("prepare", help="turn drives into a training sample cache")
+    p.add_argument("drives", nargs="+", metavar="DRIVE", help="drive folders (KITTI raw layout)")
+    p.add_argument("--out", required=True, metavar="CACHE", help="cache folder (created; resumed if present)")
+    p.add_argument("--voxel-size", type=float, default=VOXEL_SIZE, help="voxel edge in m (default %(default)s)")
+    p.add_argument("--min-range", type=float, default=MIN_RANGE, help="drop points nearer than this, m (default %(default)s)")
+    p.add_argument("--k", type=int, default=LabelConfig.k, help="lookahead labels per sample (default %(default)s)")
+    p.add_argument("--spacing", type=float, default=LabelConfig.spacing, help="lookahead spacing in m (default %(default)s)")
+    p.add_argument("--min-speed", type=float, default=LabelConfig.min_speed, help="drop frames slower than this, m/s (default %(default)s)")
+    p.add_argument("--map-size", type=int, default=MapConfig.size, help="route map pixels (default %(default)s)")
+    p.add_argument("--map-extent", type=float, default=MapConfig.extent, help="metres the route map covers (default %(default)s)")
+    p.add_argument("--feats-dtype", choices=("float16", "float32"), default="float16")
+    p.add_argument("--shard-size", type=int, default=256, help="samples per shard (default %(default)s)")
+    p.set_defaults(func=_prepare_command)
