@@ -116,8 +116,13 @@ def test_loader_workers_collate_and_seeded_augmentation(cache):
     again = data[1]
     assert torch.equal(again["coords"], batches[0]["lidar"].coords[batches[0]["lidar"].coords[:, 0] == 1, 1:])
     assert torch.equal(again["y"], batch["y"][1])
+    # set_epoch reaches persistent workers
+    loader = torch.utils.data.DataLoader(data, batch_size=4, num_workers=2, collate_fn=collate, persistent_workers=True)
+    first = next(iter(loader))
     data.set_epoch(1)
-    assert not torch.equal(data[1]["y"], again["y"])
+    second = next(iter(loader))
+    assert torch.equal(first["y"], batch["y"]) and not torch.equal(second["y"], batch["y"])
+    assert torch.equal(second["y"][1], data[1]["y"])
     plain = SampleCache(root)
     assert not torch.equal(plain[1]["y"], again["y"])  # the yaw correction moved the labels
 

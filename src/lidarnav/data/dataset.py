@@ -217,7 +217,8 @@ class SampleCache(torch.utils.data.Dataset):
             index.extend((s, i) for i in range(len(codes)) if wanted is None or int(codes[i]) in wanted)
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
         self.seed = seed
-        self.epoch = 0
+        # shared memory: set_epoch reaches DataLoader workers, persistent ones included
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
         self.augmenter = None
         if augment is not None:
             self.augmenter = Augmenter(self.config.voxel_size, self.config.labels.offsets, self.config.map.resolution, augment)
@@ -226,9 +227,13 @@ class SampleCache(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.index)
 
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch)
+
     def set_epoch(self, epoch: int) -> None:
-        """Draw new augmentations for the next epoch."""
-        self.epoch = epoch
+        """Draw new augmentations for the next epoch (call before iterating the DataLoader)."""
+        self._epoch.fill_(epoch)
 
     def _shard(self, s: int) -> dict[str, np.ndarray]:
         if s not in self._arrays:  # opened lazily, so each DataLoader worker maps its own
