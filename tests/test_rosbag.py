@@ -113,3 +113,14 @@ def test_missing_points_topic_is_a_clear_error(tmp_path):
     write_bag(bag, ros1=True)
     with pytest.raises(ValueError, match="no point cloud topic '/lidar'"):
         bag_to_drive(bag, tmp_path / "drive", BagTopics(points="/lidar"))
+
+
+def test_bag2drive_command(tmp_path):
+    from lidarnav.cli import main
+    from lidarnav.data.drive import Drive
+
+    bag = tmp_path / "drive_bag"
+    write_bag(bag, ros1=False)
+    assert main(["bag2drive", str(bag), "--out", str(tmp_path / "drive"), "--gps", ""]) == 0
+    drive = Drive(tmp_path / "drive")
+    assert len(drive) == N_SCANS and np.isnan(drive.oxts["lat"]).all() and np.isfinite(drive.oxts["wz"]).all()

@@ -13,6 +13,7 @@ COMMANDS = [
     ("lidarnav.commands", "add_info"),
     ("lidarnav.sim.simulate", "add_simulate"),
     ("lidarnav.data.dataset", "add_prepare"),
+    ("lidarnav.data.rosbag", "add_bag"),
 ]
 
 

@@ -18,6 +18,7 @@ range (255 for Velodyne drivers that publish 0..255); non-finite points are drop
 
 from __future__ import annotations
 
+import argparse
 import logging
 import os
 from dataclasses import dataclass
@@ -169,3 +170,24 @@ def bag_to_drive(
                 rec[f"w{axis}"] = rec[f"w{vehicle}"] = _interp(imu if imu is not None else odom, f"w{axis}", ts)
             writer.write_frame(pointcloud2_to_array(msg, intensity_scale), rec[0], stamp * 1e-9)
     return Drive(out)
+
+
+def _bag_command(args: argparse.Namespace) -> int:
+    topics = BagTopics(points=args.points, imu=args.imu or None, gps=args.gps or None, odometry=args.odometry or None)
+    drive = bag_to_drive(args.bag, args.out, topics, args.intensity_scale)
+    print(f"{len(drive)} frames written to {drive.path}")
+    return 0
+
+
+def add_bag(sub: argparse._SubParsersAction) -> None:
+    """The `lidarnav bag2drive` sub-command."""
+    p = sub.add_parser("bag2drive", help="convert a ROS 1 or ROS 2 bag to a drive (KITTI raw layout)")
+    p.add_argument("bag", help="a ROS 1 .bag file or a ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="DRIVE", help="drive folder to create")
+    defaults = BagTopics()
+    p.add_argument("--points", default=defaults.points, help="sensor_msgs/PointCloud2 topic (default %(default)s)")
+    p.add_argument("--imu", default=defaults.imu, help="sensor_msgs/Imu topic, '' for none (default %(default)s)")
+    p.add_argument("--gps", default=defaults.gps, help="sensor_msgs/NavSatFix topic, '' for none (default %(default)s)")
+    p.add_argument("--odometry", default=defaults.odometry, help="nav_msgs/Odometry topic, '' for none (default %(default)s)")
+    p.add_argument("--intensity-scale", type=float, default=1.0, help="divide intensities by this (255 for 0..255 drivers)")
+    p.set_defaults(func=_bag_command)
