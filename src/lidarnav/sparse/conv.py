@@ -10,7 +10,8 @@ missing input sites contributing nothing: exactly torch.nn.functional.conv3d wit
 the same stride and padding: out[s * p + o_i] += in[p] @ weight[i].
 
 Execution: the identity offset of a submanifold conv is one direct matmul; the other offsets are
-bucketed by pair count and each bucket is one gather, one bmm and one scatter-add.
+bucketed by pair count (kmap.ExecPlan): one gather of all pair rows, one bmm per bucket, and one
+sparse matmul that adds every product into its output row.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-from .kmap import KernelMap
+from .kmap import CHUNK, ExecPlan, KernelMap
 from .tensor import SparseTensor
 
 _deterministic: bool | None = None  # None: on for CPU, off for CUDA
@@ -43,71 +44,84 @@ def _per_offset(device: torch.device) -> bool:
     return bool(mode) and device.type != "cpu"
 
 
-def _with_zero_row(x: torch.Tensor) -> torch.Tensor:
-    return torch.cat([x, x.new_zeros(1, x.shape[1])])
-
-
-def _gather_gemm_scatter(
-    src: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, out_rows: int, transpose: bool
-) -> torch.Tensor:
-    """sum over offsets of src[a] @ W[i] scattered to rows b, for pairs (a, b) of every offset.
-
-    transpose=False: a = input rows, b = output rows, W = weight (the forward pass).
-    transpose=True: a = output rows, b = input rows, W = weight^T (the input gradient).
-    """
-    dev = src.device
+def _bucket_gemm(rows: torch.Tensor, weight: torch.Tensor, plan: ExecPlan, transpose: bool) -> torch.Tensor:
+    """Buffer [P, C] of every pair's product: rows of bucket g times weight[offset] (or its transpose)."""
     cols = weight.shape[1] if transpose else weight.shape[2]
-    out = src.new_empty(out_rows + 1, cols)
-    if kmap.identity is not None:
-        w = weight[kmap.identity]
-        torch.mm(src, w.t() if transpose else w, out=out[:out_rows])
-        out[out_rows].zero_()
-    else:
-        out.zero_()
-    if not kmap.groups():
-        return out[:out_rows]
-    src = _with_zero_row(src)
-    per_offset = _per_offset(dev)
-    for g in kmap.groups():
-        take, put = (g.out_pad, g.in_pad) if transpose else (g.in_pad, g.out_pad)
-        w = weight[g.offsets]
-        y = torch.bmm(src[take], w.transpose(1, 2) if transpose else w)
-        if per_offset:
-            for row, count in enumerate(g.counts):
-                out.index_add_(0, put[row, :count], y[row, :count])
-        else:
-            out.index_add_(0, put.reshape(-1), y.reshape(-1, cols))
-    return out[:out_rows]
+    buf = rows.new_empty(plan.rows, cols)
+    for offsets, start, g, m in plan.buckets:
+        w = weight[offsets]
+        stop = start + g * m
+        torch.bmm(rows[start:stop].view(g, m, -1), w.transpose(1, 2) if transpose else w,
+                  out=buf[start:stop].view(g, m, cols))
+    return buf
 
 
-# Weight gradients reduce over all pairs. One long GEMM lets the BLAS split that reduction
-# across threads, which changes the bits with the thread count; fixed-size chunks reduced in a
-# fixed order keep them the same.
-_CHUNK = 256
+def _scatter(buf: torch.Tensor, kmap: KernelMap, plan: ExecPlan, to_input: bool) -> torch.Tensor:
+    """Sum the buffer rows into their output rows (or input rows, for the input gradient).
+
+    One sparse matmul with a cached 0/1 CSR matrix: row-parallel and in a fixed order, so the
+    bits do not depend on the thread count. The deterministic mode on CUDA adds offset by offset
+    instead (each index_add_ hits a row at most once, so no two float atomics meet).
+    """
+    n = plan.n_in if to_input else plan.n_out
+    if not _per_offset(buf.device):
+        return torch.sparse.mm(plan.scatter(to_input, buf.dtype), buf)
+    out = buf.new_zeros(n, buf.shape[1])
+    dst = kmap.in_idx if to_input else kmap.out_idx
+    for (offsets, start, _, m), counts in zip(plan.buckets, plan.counts):
+        for row, (i, count) in enumerate(zip(offsets.tolist(), counts)):
+            first = start + row * m
+            out.index_add_(0, dst[i], buf[first:first + count])
+    return out
 
 
 def _pair_products(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a^T @ b for a [G, M, Cin], b [G, M, Cout] -> [G, Cin, Cout], with a fixed reduction order."""
+    """a^T @ b for a [G, M, Cin], b [G, M, Cout] -> [G, Cin, Cout], reduced chunk by chunk in a
+    fixed order (see CHUNK)."""
     g, m = a.shape[:2]
-    pad = -m % _CHUNK
+    pad = -m % CHUNK
     if pad:
         a = torch.cat([a, a.new_zeros(g, pad, a.shape[2])], 1)
         b = torch.cat([b, b.new_zeros(g, pad, b.shape[2])], 1)
-    chunks = (m + pad) // _CHUNK
-    a = a.reshape(g * chunks, _CHUNK, a.shape[2])
-    b = b.reshape(g * chunks, _CHUNK, b.shape[2])
+    chunks = (m + pad) // CHUNK
+    a = a.reshape(g * chunks, CHUNK, a.shape[2])
+    b = b.reshape(g * chunks, CHUNK, b.shape[2])
     return torch.bmm(a.transpose(1, 2), b).view(g, chunks, a.shape[2], b.shape[2]).sum(1)
 
 
-def _weight_grad(x: torch.Tensor, grad_out: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    grad_w = torch.zeros_like(weight)
+def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    plan = kmap.plan()
+    if plan is None:
+        out = x.new_zeros(kmap.n_out, weight.shape[2])
+    else:
+        out = _scatter(_bucket_gemm(x.index_select(0, plan.take_in), weight, plan, False), kmap, plan, False)
     if kmap.identity is not None:
-        grad_w[kmap.identity] = _pair_products(x[None], grad_out[None])[0]
-    if kmap.groups():
-        x, grad_out = _with_zero_row(x), _with_zero_row(grad_out)
-        for g in kmap.groups():
-            grad_w[g.offsets] = _pair_products(x[g.in_pad], grad_out[g.out_pad])
-    return grad_w
+        out = torch.addmm(out, x, weight[kmap.identity])
+    return out
+
+
+def _conv_backward(x, weight, kmap, grad_out, need_x: bool, need_w: bool):
+    plan = kmap.plan()
+    grad_x = grad_w = None
+    if plan is not None:
+        g_rows = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])]).index_select(0, plan.take_out)
+    if need_x:
+        if plan is None:
+            grad_x = x.new_zeros(kmap.n_in, weight.shape[1])
+        else:
+            grad_x = _scatter(_bucket_gemm(g_rows, weight, plan, True), kmap, plan, True)
+        if kmap.identity is not None:
+            grad_x = torch.addmm(grad_x, grad_out, weight[kmap.identity].t())
+    if need_w:
+        grad_w = torch.zeros_like(weight)
+        if kmap.identity is not None:
+            grad_w[kmap.identity] = _pair_products(x[None], grad_out[None])[0]
+        if plan is not None:
+            x_rows = x.index_select(0, plan.take_in)
+            for offsets, start, g, m in plan.buckets:
+                stop = start + g * m
+                grad_w[offsets] = _pair_products(x_rows[start:stop].view(g, m, -1), g_rows[start:stop].view(g, m, -1))
+    return grad_x, grad_w
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -115,18 +129,14 @@ class _SparseConvFunction(torch.autograd.Function):
     def forward(ctx, feats, weight, kmap):
         ctx.kmap = kmap
         ctx.save_for_backward(feats, weight)
-        return _gather_gemm_scatter(feats, weight, kmap, kmap.n_out, transpose=False)
+        return _conv_forward(feats, weight, kmap)
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, weight = ctx.saved_tensors
-        kmap = ctx.kmap
-        grad_out = grad_out.contiguous()
-        grad_feats = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            grad_feats = _gather_gemm_scatter(grad_out, weight, kmap, kmap.n_in, transpose=True)
-        if ctx.needs_input_grad[1]:
-            grad_weight = _weight_grad(feats, grad_out, weight, kmap)
+        grad_feats, grad_weight = _conv_backward(
+            feats, weight, ctx.kmap, grad_out.contiguous(), ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        )
         return grad_feats, grad_weight, None
 
 

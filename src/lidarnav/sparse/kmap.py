@@ -24,18 +24,60 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True) ->
     ]
 
 
-@dataclass
-class OffsetGroup:
-    """Offsets whose pair lists are padded to one length so a single bmm serves them all.
+# Weight gradients reduce over all pairs of an offset. One long GEMM lets the BLAS split that
+# reduction across threads, which changes the bits with the thread count; buckets are padded to
+# whole chunks so the reduction runs over fixed-size chunks in a fixed order instead.
+CHUNK = 128
 
-    Padding pairs point at row n_in of the input (a zero row) and row n_out of the output (a
-    scratch row), so they add nothing.
+
+def _scatter_matrix(dst: torch.Tensor, n_dst: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """CSR rows and columns of the 0/1 matrix [n_dst, P] that sums row r of a [P, C] buffer into
+    row dst[r] (dst < 0: padding, dropped). Within a row the columns keep their buffer order, so the
+    sum order is fixed."""
+    real = (dst >= 0).nonzero().squeeze(1)
+    order = torch.argsort(dst[real], stable=True)
+    cols = real[order]
+    crow = torch.zeros(n_dst + 1, dtype=torch.int64, device=dst.device)
+    crow[1:] = torch.cumsum(torch.bincount(dst[real], minlength=n_dst), 0)
+    return crow, cols
+
+
+@dataclass
+class ExecPlan:
+    """How a conv with this map runs: offsets (all but the identity) bucketed by pair count, each
+    bucket's pairs laid out in one buffer of P rows, [G, M] per bucket (M a multiple of CHUNK).
+
+    Forward: gather input rows `take_in`, one bmm per bucket, then one sparse matmul `scatter_out`
+    adds every buffer row into its output row. The input gradient is the same with roles swapped.
+    Padding rows gather row 0 of the input (harmless: never scattered) and the zero row n_out of a
+    padded output gradient (so they add nothing to the weight gradient).
     """
 
-    offsets: torch.Tensor  # [G] offset indices into the weight
-    in_pad: torch.Tensor  # [G, M] input rows
-    out_pad: torch.Tensor  # [G, M] output rows
-    counts: list[int]  # real pairs per offset
+    buckets: list[tuple[torch.Tensor, int, int, int]]  # (offsets [G], start row, G, M)
+    take_in: torch.Tensor  # [P] input rows
+    take_out: torch.Tensor  # [P] output rows, padding -> n_out
+    counts: list[list[int]]  # real pairs per offset of each bucket
+    out_csr: tuple[torch.Tensor, torch.Tensor]
+    in_csr: tuple[torch.Tensor, torch.Tensor]
+    n_in: int
+    n_out: int
+    _mats: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def rows(self) -> int:
+        return self.take_in.numel()
+
+    def scatter(self, to_input: bool, dtype: torch.dtype) -> torch.Tensor:
+        """The [n, P] CSR matrix summing buffer rows into output rows (or input rows)."""
+        key = (to_input, dtype)
+        mat = self._mats.get(key)
+        if mat is None:
+            crow, cols = self.in_csr if to_input else self.out_csr
+            n = self.n_in if to_input else self.n_out
+            ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
+            mat = torch.sparse_csr_tensor(crow, cols, ones, size=(n, self.rows), check_invariants=False)
+            self._mats[key] = mat
+        return mat
 
 
 @dataclass
@@ -48,7 +90,7 @@ class KernelMap:
     in_idx: list[torch.Tensor]  # per offset, int64 rows of the input
     out_idx: list[torch.Tensor]  # per offset, int64 rows of the output
     identity: int | None = None  # offset whose pairs are (i, i) for all i: one direct matmul
-    _groups: list[OffsetGroup] | None = field(default=None, repr=False)
+    _plan: ExecPlan | None = field(default=None, repr=False)
     _transposed: "KernelMap | None" = field(default=None, repr=False)
 
     @property
@@ -72,40 +114,52 @@ class KernelMap:
             self._transposed._transposed = self
         return self._transposed
 
-    def groups(self, min_fill: float = 0.6) -> list[OffsetGroup]:
-        """Offsets (all but the identity) bucketed by pair count, largest first.
+    def plan(self, min_fill: float = 0.6) -> ExecPlan | None:
+        """Bucketed execution plan (see ExecPlan), cached; None when no offset but the identity has pairs.
 
         An offset joins the current bucket while its count is at least `min_fill` of the bucket's
         largest, which bounds the padding waste; mirrored offsets of a submanifold map have equal
         counts and always share a bucket.
         """
-        if self._groups is not None:
-            return self._groups
+        if self._plan is not None or not any(
+            c for i, c in enumerate(self.pair_counts) if i != self.identity
+        ):
+            return self._plan
         counts = self.pair_counts
         order = sorted(
             (i for i in range(self.kernel_volume) if i != self.identity and counts[i] > 0),
             key=lambda i: (-counts[i], i),
         )
-        buckets: list[list[int]] = []
+        groups: list[list[int]] = []
         for i in order:
-            if buckets and counts[i] >= min_fill * counts[buckets[-1][0]]:
-                buckets[-1].append(i)
+            if groups and counts[i] >= min_fill * counts[groups[-1][0]]:
+                groups[-1].append(i)
             else:
-                buckets.append([i])
-        groups = []
-        for bucket in buckets:
-            m = counts[bucket[0]]
-            dev = self.in_idx[bucket[0]].device
-            in_pad = torch.full((len(bucket), m), self.n_in, dtype=torch.int64, device=dev)
-            out_pad = torch.full((len(bucket), m), self.n_out, dtype=torch.int64, device=dev)
-            for row, i in enumerate(bucket):
-                in_pad[row, : counts[i]] = self.in_idx[i]
-                out_pad[row, : counts[i]] = self.out_idx[i]
-            groups.append(
-                OffsetGroup(torch.tensor(bucket, device=dev), in_pad, out_pad, [counts[i] for i in bucket])
-            )
-        self._groups = groups
-        return groups
+                groups.append([i])
+        dev = self.in_idx[order[0]].device
+        buckets, take_in, dst_in, dst_out = [], [], [], []
+        start = 0
+        for group in groups:
+            m = -(-counts[group[0]] // CHUNK) * CHUNK
+            for i in group:
+                pad = m - counts[i]
+                take_in.append(torch.cat([self.in_idx[i], self.in_idx[i].new_zeros(pad)]))
+                dst_in.append(torch.cat([self.in_idx[i], self.in_idx[i].new_full((pad,), -1)]))
+                dst_out.append(torch.cat([self.out_idx[i], self.out_idx[i].new_full((pad,), -1)]))
+            buckets.append((torch.tensor(group, device=dev), start, len(group), m))
+            start += len(group) * m
+        dst_in, dst_out = torch.cat(dst_in), torch.cat(dst_out)
+        self._plan = ExecPlan(
+            buckets=buckets,
+            take_in=torch.cat(take_in),
+            take_out=torch.where(dst_out >= 0, dst_out, torch.full_like(dst_out, self.n_out)),
+            counts=[[counts[i] for i in group] for group in groups],
+            out_csr=_scatter_matrix(dst_out, self.n_out),
+            in_csr=_scatter_matrix(dst_in, self.n_in),
+            n_in=self.n_in,
+            n_out=self.n_out,
+        )
+        return self._plan
 
 
 def _empty_index(device) -> torch.Tensor:
@@ -149,7 +203,7 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
 
     span = 2 * r * dilation + 1  # keys a column window can hold
     window = torch.arange(span, device=dev)
-    zs = torch.arange(-r, r + 1, device=dev) * dilation
+    none = torch.full((n,), -1, dtype=torch.int64, device=dev)
     for ax, ay in itertools.product(range(k), repeat=2):
         ox, oy = (ax - r) * dilation, (ay - r) * dilation
         if (ox, oy) < (0, 0):
@@ -160,17 +214,18 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
             start = rows + 1
         else:
             start = torch.searchsorted(keys, base - r * dilation)
-        cand = (start[:, None] + window).clamp_(max=n - 1)
-        diff = keys[cand] - base[:, None]  # [n, span]
-        match = diff[:, :, None] == zs  # [n, span, 2r+1]
-        found = match.any(1)
-        where = match.to(torch.uint8).argmax(1)
+        cand = (start[:, None] + window).clamp_(max=n - 1).t().contiguous()  # [span, n]
+        diff = keys[cand] - base  # [span, n]
         for iz in range(2 * r + 1):
             oz = (iz - r) * dilation
             if (ox, oy) == (0, 0) and oz <= 0:
                 continue
-            sel = found[:, iz].nonzero().squeeze(1)
-            nbr = cand[sel, where[sel, iz]]
+            # keys are unique and sorted, so at most one window slot holds base + oz
+            nbr = none
+            for m in range(span):
+                nbr = torch.where(diff[m] == oz, cand[m], nbr)
+            sel = (nbr >= 0).nonzero().squeeze(1)
+            nbr = nbr[sel]
             fwd = index(ax, ay, iz)
             back = index(k - 1 - ax, k - 1 - ay, k - 1 - iz)
             out_idx[fwd], in_idx[fwd] = sel, nbr

@@ -1,0 +1,228 @@
+"""Sparse-engine benchmark on real KITTI HDL-64E scans.
+
+The Fast-LiDARNet-shaped stack (stem, four residual blocks 16-16-32-64 of two SubMConv3d, a
+stride-2 conv after each) at 0.2 m voxels with points under 3 m dropped: voxel counts per level,
+kernel-map and conv time per layer, the whole forward (voxelization and kernel maps included) and
+forward + backward; the same stack in spconv side by side when it is installed. Writes JSON.
+
+    python benchmarks/sparse.py --json bench-results/sparse.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lidarnav import sparse
+from lidarnav.models.fastlidarnet import FastLiDARNetBackbone
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+DENSE_SCAN = DATA / "kitti_dense_scan" / "000000.bin"
+RAW_SCANS = DATA / "kitti_raw_scans" / "velodyne_points" / "data"
+VOXEL = 0.2
+MIN_RANGE = 3.0
+
+
+def load_scan(path: Path) -> torch.Tensor:
+    pts = torch.from_numpy(np.fromfile(path, dtype=np.float32).reshape(-1, 4))
+    return pts[pts[:, :3].norm(dim=1) >= MIN_RANGE]
+
+
+def timed(fn, repeats: int) -> dict:
+    """Median and min wall time (ms) of `fn` over `repeats` runs after one warm-up."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - start) * 1e3)
+    return {"median_ms": statistics.median(times), "min_ms": min(times), "runs": repeats}
+
+
+def to_input(points: torch.Tensor) -> sparse.SparseTensor:
+    coords, feats, _ = sparse.voxelize(points, VOXEL)
+    return sparse.sparse_collate([coords], [feats])
+
+
+def build_maps(x: sparse.SparseTensor, levels: int = 4) -> None:
+    stride = 1
+    for _ in range(levels):
+        x.maps.submanifold(stride, 3, 1)
+        x.maps.downsample(stride, 2, 2)
+        stride *= 2
+
+
+def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> tuple[list[dict], list[dict]]:
+    """Kernel-map time and voxels of every level, and the time of every layer with warm maps."""
+    rows = []
+    x = to_input(points)
+    # maps of each level, timed on a cache that already holds the coarser coordinates' parents
+    cache_src = to_input(points)
+    build_maps(cache_src)
+    stride = 1
+    for level in range(4):
+        coords = cache_src.maps.coords(stride)
+        fresh = lambda: sparse.SparseTensor(torch.zeros(len(coords), 1), coords, stride=stride)  # noqa: E731
+        t_subm = timed(lambda: fresh().maps.submanifold(stride, 3, 1), repeats)
+        t_down = timed(lambda: fresh().maps.downsample(stride, 2, 2), repeats)
+        kmap = cache_src.maps.submanifold(stride, 3, 1)
+        rows.append({
+            "level": level, "stride": stride, "voxels": len(coords),
+            "pairs_per_voxel": kmap.num_pairs / max(len(coords), 1),
+            "submanifold_map_ms": t_subm["median_ms"], "downsample_map_ms": t_down["median_ms"],
+        })
+        stride *= 2
+    rows.append({"level": 4, "stride": stride, "voxels": len(cache_src.maps.coords(stride))})
+    # conv time per layer with warm maps
+    convs = []
+    with torch.no_grad():
+        y = x
+        build_maps(x)
+        modules = [("stem", net.stem)] + [
+            (f"stage{i}.{part}", m) for i, stage in enumerate(net.stages) for part, m in (("block", stage[0]), ("down", stage[1]))
+        ]
+        for name, module in modules:
+            inp = y
+            t = timed(lambda: module(inp), repeats)
+            with sparse.count_macs() as layers:
+                y = module(inp)
+            convs.append({"layer": name, "sites_in": len(inp), "sites_out": len(y),
+                          "macs": sum(l["macs"] for l in layers), "ms": t["median_ms"]})
+    return rows, convs
+
+
+def engine_figures(points: torch.Tensor, repeats: int) -> dict:
+    torch.manual_seed(0)
+    net = FastLiDARNetBackbone(in_channels=4)
+    net.eval()
+    x = to_input(points)
+    with torch.no_grad(), sparse.count_macs() as layers:
+        net(x)
+    figures = {
+        "points": len(points),
+        "voxels": len(x),
+        "gmacs": sum(l["macs"] for l in layers) / 1e9,
+        "voxelize": timed(lambda: to_input(points), repeats),
+    }
+    maps = timed(lambda: build_maps(to_input(points)), repeats)
+    figures["kernel_maps"] = {k: v - figures["voxelize"][k] if k != "runs" else v for k, v in maps.items()}
+    warm = to_input(points)
+    build_maps(warm)
+    with torch.no_grad():
+        figures["convs_warm_maps"] = timed(lambda: net(warm), repeats)
+        figures["forward"] = timed(lambda: net(to_input(points)), repeats)
+    net.train()
+    figures["forward_backward"] = timed(lambda: net(to_input(points)).sum().backward(), repeats)
+    figures["kernel_map_share_of_forward"] = figures["kernel_maps"]["median_ms"] / figures["forward"]["median_ms"]
+    return figures
+
+
+# ---- spconv, side by side ------------------------------------------------------------------------
+
+
+def spconv_figures(points: torch.Tensor, repeats: int) -> dict | None:
+    try:
+        import spconv.pytorch as spc
+        import spconv.pytorch.ops as spc_ops
+    except ImportError:
+        return None
+    spc_ops.get_current_stream = lambda: 0  # its backward asks for a CUDA stream, absent on CPU torch
+    widths = (16, 16, 32, 64)
+
+    def block(c):
+        return spc.SparseSequential(
+            spc.SubMConv3d(c, c, 3, bias=False, indice_key=None), torch.nn.BatchNorm1d(c), torch.nn.ReLU(),
+            spc.SubMConv3d(c, c, 3, bias=False), torch.nn.BatchNorm1d(c), torch.nn.ReLU(),
+        )
+
+    layers = [spc.SubMConv3d(4, 16, 3, bias=False), torch.nn.BatchNorm1d(16), torch.nn.ReLU()]
+    for i, w in enumerate(widths):
+        out = widths[min(i + 1, 3)]
+        layers += [block(w), spc.SparseConv3d(w, out, 2, 2, bias=False), torch.nn.BatchNorm1d(out), torch.nn.ReLU()]
+    net = spc.SparseSequential(*layers).eval()
+
+    def run():
+        coords, feats, _ = sparse.voxelize(points, VOXEL)
+        coords = coords - coords.min(0).values
+        shape = (coords.max(0).values + 1).tolist()
+        idx = torch.cat([torch.zeros(len(coords), 1, dtype=torch.int32), coords], 1)
+        return net(spc.SparseConvTensor(feats, idx, shape, 1))
+
+    result = {"version": getattr(__import__("spconv"), "__version__", "?")}
+    before = torch.get_num_threads()
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        with torch.no_grad():
+            result[f"forward_{threads}_threads"] = timed(run, repeats)
+    torch.set_num_threads(before)
+    result["note"] = "spconv's CPU scatter-add races with more than one thread: the 2-thread result is wrong"
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if not DENSE_SCAN.exists():
+        print(f"skipped: the KITTI scans are not at {DENSE_SCAN.relative_to(DENSE_SCAN.parents[3])}; "
+              "see the README for the data folder")
+        return 0
+    dense = load_scan(DENSE_SCAN)
+    report = {
+        "benchmark": "sparse",
+        "machine": {"cpu_threads": torch.get_num_threads(), "cores": os.cpu_count(),
+                    "torch": torch.__version__, "python": platform.python_version()},
+        "voxel_size_m": VOXEL, "min_range_m": MIN_RANGE,
+        "dense_scan": engine_figures(dense, args.repeats),
+    }
+    levels, convs = per_layer(FastLiDARNetBackbone(in_channels=4).eval(), dense, args.repeats)
+    report["dense_scan"]["levels"] = levels
+    report["dense_scan"]["layers"] = convs
+    spconv = spconv_figures(dense, args.repeats)
+    report["spconv"] = spconv if spconv else "not installed (pip install -e '.[bench]')"
+    if RAW_SCANS.exists():
+        fwd = []
+        net = FastLiDARNetBackbone(in_channels=4).eval()
+        for path in sorted(RAW_SCANS.glob("*.bin")):
+            pts = load_scan(path)
+            with torch.no_grad():
+                t = timed(lambda: net(to_input(pts)), max(3, args.repeats // 5))
+            fwd.append({"scan": path.name, "voxels": len(to_input(pts)), "forward_ms": t["median_ms"]})
+        report["raw_scans"] = {"scans": fwd, "median_forward_ms": statistics.median(r["forward_ms"] for r in fwd)}
+    d = report["dense_scan"]
+    print(f"kitti_dense_scan/000000.bin: {d['points']} points -> {d['voxels']} voxels, {d['gmacs']:.3f} GMAC")
+    print("  levels (voxels): " + ", ".join(str(l["voxels"]) for l in levels))
+    for key in ("voxelize", "kernel_maps", "convs_warm_maps", "forward", "forward_backward"):
+        print(f"  {key:<18} median {d[key]['median_ms']:7.1f} ms   min {d[key]['min_ms']:7.1f} ms")
+    print(f"  kernel maps are {100 * d['kernel_map_share_of_forward']:.0f}% of the forward")
+    for c in convs:
+        print(f"    {c['layer']:<14} {c['sites_in']:>6} -> {c['sites_out']:>6} sites  {c['macs'] / 1e6:7.1f} MMAC  {c['ms']:6.2f} ms")
+    if spconv:
+        for t in (1, 2):
+            print(f"  spconv {spconv['version']} forward, {t} thread(s): median {spconv[f'forward_{t}_threads']['median_ms']:.1f} ms"
+                  + (" (racy, wrong)" if t == 2 else ""))
+    if "raw_scans" in report:
+        print(f"  kitti_raw_scans: median forward {report['raw_scans']['median_forward_ms']:.1f} ms over {len(report['raw_scans']['scans'])} scans")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.json.with_suffix(".tmp")
+        tmp.write_text(json.dumps(report, indent=2))
+        tmp.replace(args.json)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
