@@ -80,3 +80,27 @@ def test_route_maps_over_krems():
     ahead = maps[:, ROUTE_CHANNEL, :28].sum()
     behind = maps[:, ROUTE_CHANNEL, 36:].sum()
     assert ahead > behind
+
+
+def test_turns_at_junctions_from_route_and_map(tmp_path):
+    pytest.importorskip("osmium")
+    from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
+
+    # a T junction at the origin: a west-east street and a street north from the junction
+    proj = LocalProjection(48.4, 15.6)
+    pts = {1: (-200.0, 0.0), 2: (0.0, 0.0), 3: (200.0, 0.0), 4: (0.0, 200.0)}
+    nodes = [OsmNode(k, *(float(v) for v in proj.to_latlon(*xy))) for k, xy in pts.items()]
+    ways = [OsmWay(1, [1, 2, 3], {"highway": "residential"}), OsmWay(2, [2, 4], {"highway": "residential"})]
+    osm = write_osm(tmp_path / "t.osm", nodes, ways, bounds=(48.39, 15.59, 48.41, 15.61))
+
+    def latlon(ids):
+        lat, lon = proj.to_latlon(*np.array([pts[k] for k in ids]).T)
+        return np.stack([lat, lon], axis=1)
+
+    left = RouteMapper(osm, latlon([1, 2, 4]), CFG)
+    assert len(left.junctions) == 1 and np.allclose(left.junctions[0], [0.0, 0.0], atol=0.05)
+    progress = np.arange(2.5, 400.0, 5.0)  # the junction is 200 m along
+    codes = left.maneuvers(progress)
+    np.testing.assert_array_equal(codes == 1, (progress >= 180.0) & (progress <= 210.0))
+    straight = RouteMapper(osm, latlon([1, 2, 3]), CFG)
+    assert (straight.maneuvers(progress) == 0).all()

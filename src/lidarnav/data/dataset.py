@@ -3,7 +3,8 @@
 `prepare(drives, out)` (the `lidarnav prepare` command) turns each drive's labelled frames
 into samples: voxel coords (int16, at `voxel_size`), voxel features (mean point x y z
 reflectance, float16 by default), the lookahead labels y_0..y_{K-1} (float32), the maneuver code
-(int8, index into MANEUVERS) and, when the drive has map.osm and route.json, the route map
+(int8, index into MANEUVERS: from the drive's maneuvers.txt, else from route and map,
+else from the curvature) and, when the drive has map.osm and route.json, the route map
 (uint8 [2, S, S]). Layout::
 
     CACHE/cache.json                 the PrepareConfig it was built with
@@ -57,7 +58,7 @@ class PrepareConfig:
     map: MapConfig = field(default_factory=MapConfig)
     feats_dtype: str = "float16"
     shard_size: int = 256
-    turn_curvature: float = 1.0 / 30.0  # for drives without maneuvers.txt (derive_maneuvers)
+    turn_curvature: float = 1.0 / 30.0  # for drives with neither maneuvers.txt nor a map (derive_maneuvers)
 
     def __post_init__(self) -> None:
         if self.feats_dtype not in ("float16", "float32"):
@@ -101,21 +102,28 @@ def _open_config(out: Path, config: PrepareConfig) -> None:
 
 
 def _drive_plan(drive: Drive, config: PrepareConfig):
-    """Labelled frames, their labels and maneuver codes, and the route mapper (or None)."""
+    """Labelled frames and their labels, maneuver codes, route mapper and route progress (or None).
+
+    Maneuvers come from the drive's maneuvers.txt, else from its route and map (turns at
+    junctions), else from the curvature labels (derive_maneuvers).
+    """
     oxts = drive.oxts
     labels = lookahead_labels(drive.oxts_timestamps, oxts["wz"], oxts["vf"], config.labels)
-    names = drive.maneuvers
-    if names is None:
-        maneuvers = derive_maneuvers(labels.y, config.turn_curvature)
-    else:
-        maneuvers = np.array([MANEUVERS.index(names[i]) for i in labels.frames], dtype=np.int8)
-    mapper = None
+    mapper = progress = None
     if drive.map_path is not None and drive.route is not None:
         mapper = RouteMapper(drive.map_path, drive.route, config.map)
+        progress = mapper.match(oxts["lat"][labels.frames], oxts["lon"][labels.frames])
     else:
         log.warning("%s has no %s: its samples carry no route map (LiDAR-only models only)",
                     drive.name, "map.osm" if drive.map_path is None else "route.json")
-    return labels, maneuvers, mapper
+    names = drive.maneuvers
+    if names is not None:
+        maneuvers = np.array([MANEUVERS.index(names[i]) for i in labels.frames], dtype=np.int8)
+    elif mapper is not None:
+        maneuvers = mapper.maneuvers(progress)
+    else:
+        maneuvers = derive_maneuvers(labels.y, config.turn_curvature)
+    return labels, maneuvers, mapper, progress
 
 
 def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config: PrepareConfig = PrepareConfig()) -> dict:
@@ -138,8 +146,7 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
     total = sum(len(plan[1].frames) for plan in plans)
     feats_dtype = np.dtype(config.feats_dtype)
     with tqdm(total=total, desc="prepare", unit="frame") as bar:
-        for drive, labels, maneuvers, mapper in plans:
-            progress = mapper.match(drive.oxts["lat"][labels.frames], drive.oxts["lon"][labels.frames]) if mapper else None
+        for drive, labels, maneuvers, mapper, progress in plans:
             for start in range(0, len(labels.frames), config.shard_size):
                 rows = np.arange(start, min(start + config.shard_size, len(labels.frames)))
                 shard = out / SHARDS / f"{drive.name}-{start // config.shard_size:05d}"

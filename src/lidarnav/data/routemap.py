@@ -89,6 +89,25 @@ def match_to_route(fixes: np.ndarray, route: np.ndarray, window: float = 60.0) -
     return out
 
 
+def route_turns(route: np.ndarray, junctions: np.ndarray, turn_angle: float = math.radians(30.0), reach: float = 15.0, snap: float = 5.0) -> np.ndarray:
+    """Arc lengths (m) along the route [R, 2] where it turns at a junction [J, 2] (metres).
+
+    A route vertex within `snap` m of a junction is a crossing; the route turns there when its
+    direction `reach` m before and after differs by more than `turn_angle`.
+    """
+    if len(junctions) == 0:
+        return np.zeros(0)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    near = np.linalg.norm(route[:, None, :] - junctions[None, :, :], axis=2).min(axis=1) <= snap
+    at = lambda d: np.stack([np.interp(d, arc, route[:, 0]), np.interp(d, arc, route[:, 1])], axis=-1)  # noqa: E731
+    s = arc[near]
+    before, here, after = at(s - reach), at(s), at(s + reach)
+    h_in = np.arctan2(*(here - before)[:, ::-1].T)
+    h_out = np.arctan2(*(after - here)[:, ::-1].T)
+    turn = np.abs((h_out - h_in + math.pi) % (2 * math.pi) - math.pi) > turn_angle
+    return np.unique(s[turn])
+
+
 def render_map(
     roads: Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
 ) -> np.ndarray:
@@ -134,11 +153,26 @@ class RouteMapper:
         proj = self.network.projection
         self.roads = [road.xy for road in self.network.roads]
         self.route = np.stack(proj.to_xy(route_latlon[:, 0], route_latlon[:, 1]), axis=1)
+        graph = self.network.graph()
+        # junctions: nodes where three or more streets meet
+        self.junctions = np.array(
+            [[graph.nodes[n]["x"], graph.nodes[n]["y"]] for n in graph if len(set(graph.successors(n)) | set(graph.predecessors(n))) >= 3]
+        ).reshape(-1, 2)
         self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
 
     def fixes(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
         """GPS fixes (degrees) -> [..., 2] east/north metres in the map's frame."""
         return np.stack(self.network.projection.to_xy(lat, lon), axis=-1)
+
+    def maneuvers(self, progress: np.ndarray, before: float = 20.0, after: float = 10.0) -> np.ndarray:
+        """Maneuver codes (drive.MANEUVERS) from the route and map: turn from `before` metres ahead of
+        a junction where the route turns until `after` metres past it, lane-stable elsewhere."""
+        from lidarnav.data.drive import MANEUVERS
+
+        turns = route_turns(self.route, self.junctions)
+        d = turns[None, :] - np.asarray(progress)[:, None]
+        turning = ((d <= before) & (d >= -after)).any(axis=1)
+        return np.where(turning, MANEUVERS.index("turn"), MANEUVERS.index("lane_stable")).astype(np.int8)
 
     def match(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
         """Arc length (m) along the route of GPS fixes in driving order (see match_to_route)."""
