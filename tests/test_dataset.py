@@ -16,7 +16,7 @@ from lidarnav.data.dataset import PrepareConfig, SampleCache, collate, prepare
 from lidarnav.data.drive import Drive, DriveWriter
 from lidarnav.data.labels import LabelConfig, lookahead_labels
 from lidarnav.data.points import prepare_points
-from lidarnav.data.routemap import ROAD_CHANNEL, ROUTE_CHANNEL, MapConfig
+from lidarnav.data.routemap import MapConfig
 from lidarnav.sparse import SparseTensor
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -141,10 +141,12 @@ def test_drive_without_map_and_lane_stable_filter(tmp_path, caplog):
         collate([data[0], {**data[1], "map": torch.zeros(2, 32, 32, dtype=torch.uint8)}])
 
 
-def test_prepare_command(tmp_path):
+def test_prepare_command_skips_drives_without_oxts(tmp_path, capsys):
     from lidarnav.cli import main
 
     drive = make_drive(tmp_path / "drive_c", with_map=False, n=16)
-    assert main(["prepare", str(drive), "--out", str(tmp_path / "cache"), "--shard-size", "64", "--voxel-size", "0.4"]) == 0
+    args = ["prepare", str(drive), str(SCANS), str(OXTS), "--out", str(tmp_path / "cache"), "--shard-size", "64", "--voxel-size", "0.4"]
+    assert main(args) == 0
+    assert "1 bad frames and 2 drives skipped" in capsys.readouterr().out
     data = SampleCache(tmp_path / "cache")
-    assert data.config.voxel_size == 0.4 and len(data) >= 5
+    assert data.config.voxel_size == 0.4 and len(data) >= 5 and {data[i]["drive"] for i in range(len(data))} == {"drive_c"}

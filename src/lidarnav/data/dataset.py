@@ -35,7 +35,7 @@ import torch
 from tqdm import tqdm
 
 from lidarnav.data.augment import AugmentConfig, Augmenter
-from lidarnav.data.drive import MANEUVERS, BadFrameError, Drive
+from lidarnav.data.drive import MANEUVERS, BadFrameError, Drive, DriveError
 from lidarnav.data.labels import LabelConfig, derive_maneuvers, lookahead_labels
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
 from lidarnav.data.routemap import MapConfig, RouteMapper
@@ -126,11 +126,46 @@ def _drive_plan(drive: Drive, config: PrepareConfig):
     return labels, maneuvers, mapper, progress
 
 
+def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareConfig, bar: tqdm) -> dict[str, np.ndarray]:
+    """The arrays of one shard: the samples of label rows `rows`, bad frames reported and left out."""
+    labels, maneuvers, mapper, progress = plan
+    row_of = {int(labels.frames[r]): r for r in rows}
+    coords, feats, kept, maps = [], [], [], []
+    for frame in drive.frames(labels.frames[rows]):
+        c, f = prepare_points(frame.scan, config.voxel_size, config.min_range)
+        if len(c) == 0:
+            drive.report(BadFrameError(frame.index, f"no points beyond {config.min_range} m"))
+            continue
+        if c.abs().max() > _INT16.max:
+            raise ValueError(f"{drive.name} frame {frame.index}: voxel coords exceed int16 (points over "
+                             f"{_INT16.max * config.voxel_size:.0f} m away)")
+        r = row_of[frame.index]
+        coords.append(c.numpy().astype(np.int16))
+        feats.append(f.numpy().astype(config.feats_dtype))
+        kept.append(r)
+        if mapper is not None:
+            maps.append(mapper.render_frame(frame.oxts["lat"], frame.oxts["lon"], frame.oxts["yaw"], progress[r]))
+        bar.update(1)
+    bar.update(len(rows) - len(kept))
+    arrays = {
+        "coords": np.concatenate(coords) if coords else np.zeros((0, 3), np.int16),
+        "feats": np.concatenate(feats) if feats else np.zeros((0, 4), config.feats_dtype),
+        "offsets": np.concatenate([[0], np.cumsum([len(c) for c in coords])]).astype(np.int64),
+        "y": labels.y[kept].astype(np.float32).reshape(-1, config.labels.k),
+        "maneuver": maneuvers[kept].astype(np.int8),
+        "frame": labels.frames[kept].astype(np.int32),
+    }
+    if mapper is not None:
+        arrays["map"] = np.stack(maps) if maps else np.zeros((0, 2, config.map.size, config.map.size), np.uint8)
+    return arrays
+
+
 def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config: PrepareConfig = PrepareConfig()) -> dict:
     """Prepare drives into the cache at `out` (see the module docstring); returns a summary.
 
-    Bad frames are reported (logged, and listed per shard) and skipped. Shards already in the
-    cache are kept, so an interrupted run picks up where it stopped.
+    Bad frames are reported (logged, and listed per shard) and skipped; so are drives that
+    cannot give samples (no scans or no OXTS), with the reason. Shards already in the cache are
+    kept, so an interrupted run picks up where it stopped.
     """
     out = Path(out)
     names = [Path(d).name for d in drives]
@@ -138,55 +173,33 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
         raise ValueError(f"drives must have distinct folder names, got {names}")
     _open_config(out, config)
     (out / SHARDS).mkdir(exist_ok=True)
+    summary = {"samples": 0, "bad_frames": {}, "skipped_drives": {}, "shards_written": 0, "shards_kept": 0}
     plans = []
     for path in drives:
-        drive = Drive(path)
-        plans.append((drive, *_drive_plan(drive, config)))
-    summary = {"samples": 0, "bad_frames": {}, "shards_written": 0, "shards_kept": 0}
-    total = sum(len(plan[1].frames) for plan in plans)
-    feats_dtype = np.dtype(config.feats_dtype)
-    with tqdm(total=total, desc="prepare", unit="frame") as bar:
-        for drive, labels, maneuvers, mapper, progress in plans:
-            for start in range(0, len(labels.frames), config.shard_size):
-                rows = np.arange(start, min(start + config.shard_size, len(labels.frames)))
+        try:
+            drive = Drive(path)
+            if not drive.has_scans:
+                raise DriveError(f"{drive.path} has no scans (velodyne_points/data missing)")
+            plans.append((drive, _drive_plan(drive, config)))
+        except DriveError as err:
+            log.error("skipping drive %s: %s", path, err)
+            summary["skipped_drives"][Path(path).name] = str(err)
+    with tqdm(total=sum(len(plan[0].frames) for _, plan in plans), desc="prepare", unit="frame") as bar:
+        for drive, plan in plans:
+            n = len(plan[0].frames)
+            for start in range(0, n, config.shard_size):
+                rows = np.arange(start, min(start + config.shard_size, n))
                 shard = out / SHARDS / f"{drive.name}-{start // config.shard_size:05d}"
                 if shard.exists():
                     summary["shards_kept"] += 1
                     summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))
                     bar.update(len(rows))
                     continue
-                row_of = {int(labels.frames[r]): r for r in rows}
-                coords, feats, kept, maps = [], [], [], []
-                for frame in drive.frames(labels.frames[rows]):
-                    c, f = prepare_points(frame.scan, config.voxel_size, config.min_range)
-                    if len(c) == 0:
-                        drive.report(BadFrameError(frame.index, f"no points beyond {config.min_range} m"))
-                        continue
-                    if c.abs().max() > _INT16.max:
-                        raise ValueError(f"{drive.name} frame {frame.index}: voxel coords exceed int16; points over {_INT16.max * config.voxel_size:.0f} m away")
-                    r = row_of[frame.index]
-                    coords.append(c.numpy().astype(np.int16))
-                    feats.append(f.numpy().astype(feats_dtype))
-                    kept.append(r)
-                    if mapper is not None:
-                        ox = frame.oxts
-                        maps.append(mapper.render_frame(ox["lat"], ox["lon"], ox["yaw"], progress[r]))
-                    bar.update(1)
-                bar.update(len(rows) - len(kept))
-                arrays = {
-                    "coords": np.concatenate(coords) if coords else np.zeros((0, 3), np.int16),
-                    "feats": np.concatenate(feats) if feats else np.zeros((0, 4), feats_dtype),
-                    "offsets": np.concatenate([[0], np.cumsum([len(c) for c in coords])]).astype(np.int64),
-                    "y": labels.y[kept].astype(np.float32).reshape(-1, config.labels.k),
-                    "maneuver": maneuvers[kept].astype(np.int8),
-                    "frame": labels.frames[kept].astype(np.int32),
-                }
-                if mapper is not None:
-                    arrays["map"] = np.stack(maps) if maps else np.zeros((0, 2, config.map.size, config.map.size), np.uint8)
-                bad = {i: reason for i, reason in drive.bad_frames.items() if i in row_of}
-                _save_shard(shard, arrays, bad)
+                arrays = _build_shard(drive, plan, rows, config, bar)
+                in_shard = set(plan[0].frames[rows].tolist())
+                _save_shard(shard, arrays, {i: why for i, why in drive.bad_frames.items() if i in in_shard})
                 summary["shards_written"] += 1
-                summary["samples"] += len(kept)
+                summary["samples"] += len(arrays["frame"])
             if drive.bad_frames:
                 summary["bad_frames"][drive.name] = dict(sorted(drive.bad_frames.items()))
     return summary
@@ -300,7 +313,7 @@ def _prepare_command(args: argparse.Namespace) -> int:
     summary = prepare(args.drives, args.out, config)
     bad = sum(len(v) for v in summary["bad_frames"].values())
     print(f"{summary['samples']} samples in {args.out} ({summary['shards_written']} shards written, "
-          f"{summary['shards_kept']} kept); {bad} bad frames skipped")
+          f"{summary['shards_kept']} kept); {bad} bad frames and {len(summary['skipped_drives'])} drives skipped")
     return 0
 
 
