@@ -3,7 +3,8 @@
 By default builds a drive from the real KITTI files (the 20 raw HDL-64E scans, cycled, with the
 108 real OXTS packets of drive 0001 and a one-street OSM map along its GPS track), prepares it at
 the paper's settings (0.2 m voxels, K = 10 at 1 m, 64 px maps over 80 m), then times whole
-epochs of augmented batches with `--workers` DataLoader workers; reports the median.
+epochs of augmented batches with `--workers` DataLoader workers; reports the median, and the
+median time of one augmented item on one core in the main process (less sensitive to other load).
 
     python benchmarks/loader.py --json bench-results/loader.json
     python benchmarks/loader.py --cache CACHE        # an existing cache instead
@@ -75,12 +76,20 @@ def main() -> int:
                 voxels.append(len(batch["lidar"].feats) / len(batch["y"]))
             if epoch:  # the first epoch starts the workers
                 rates.append(n / (time.perf_counter() - t0))
+        del loader  # stop the workers before the single-core timing
+        torch.set_num_threads(1)
+        item_ms = []
+        for i in range(min(len(data), 200)):
+            t0 = time.perf_counter()
+            data[i]
+            item_ms.append(1e3 * (time.perf_counter() - t0))
         result = {
             "benchmark": "loader",
             "samples_per_epoch": len(data),
             "samples_per_s_median": statistics.median(rates),
             "samples_per_s": rates,
             "target_samples_per_s": 200,
+            "item_ms_median_one_core": statistics.median(item_ms),
             "mean_voxels_per_sample": float(np.mean(voxels)),
             "workers": args.workers,
             "batch_size": args.batch_size,
