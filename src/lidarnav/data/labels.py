@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidarnav.data.drive import MANEUVERS
+
 
 @dataclass(frozen=True)
 class LabelConfig:
@@ -89,7 +91,5 @@ def derive_maneuvers(y: np.ndarray, turn_curvature: float = 1.0 / 30.0) -> np.nd
     30 m radius, sharper than any lane-keeping curve of a town street), else lane-stable.
     Junk cannot be told from the IMU; only a drive's own labels mark it.
     """
-    from lidarnav.data.drive import MANEUVERS
-
     turn = np.abs(np.asarray(y)).max(axis=1) > turn_curvature if len(y) else np.zeros(0, bool)
     return np.where(turn, MANEUVERS.index("turn"), MANEUVERS.index("lane_stable")).astype(np.int8)

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidarnav.data.drive import MANEUVERS
+
 ROAD_CHANNEL, ROUTE_CHANNEL = 0, 1
 
 
@@ -167,8 +169,6 @@ class RouteMapper:
     def maneuvers(self, progress: np.ndarray, before: float = 20.0, after: float = 10.0) -> np.ndarray:
         """Maneuver codes (drive.MANEUVERS) from the route and map: turn from `before` metres ahead of
         a junction where the route turns until `after` metres past it, lane-stable elsewhere."""
-        from lidarnav.data.drive import MANEUVERS
-
         turns = route_turns(self.route, self.junctions)
         d = turns[None, :] - np.asarray(progress)[:, None]
         turning = ((d <= before) & (d >= -after)).any(axis=1)
