@@ -1,0 +1,189 @@
+"""The deployment runtime: scan + odometry + GPS + route -> policy -> fusion -> curvature command.
+
+`Runtime.step` is all a car (or the closed-loop simulator, which drives the same object) calls
+once per LiDAR frame. It prepares the scan exactly as `lidarnav prepare` did for training
+(`data.points.prepare_points` at the cache's voxel size and range filter), renders the
+heading-up route map around the GPS fix when the policy takes maps (`data.routemap`, the same
+renderer and the same in-order route matching as the cache), runs the policy on the batch of one,
+advances the odometry EKF to get the travelled distance d, and feeds the fusion buffer keyed by d
+(Algorithm 1). It knows nothing of simulators or training.
+
+The policy is a `lidarnav.models.Policy` (or any module honouring its contract:
+`policy(lidar: SparseTensor, route_map: Tensor [1, 2, S, S] in [0, 1] | None)` returns
+`(x [1, K], nig)`, nig None for a deterministic head or (gamma, nu, alpha, beta) each [1, K]; a
+truthy `uses_map` says it takes maps) or a checkpoint file (`load_policy`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from lidarnav.data.dataset import PrepareConfig
+from lidarnav.data.points import prepare_points
+from lidarnav.data.routemap import RouteMapper, match_to_route
+from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
+from lidarnav.deploy.odometry import OdometryEKF
+from lidarnav.models.evidential import epistemic_var, predictive_var
+from lidarnav.models.policy import Policy, PolicyConfig
+from lidarnav.sparse import sparse_collate
+
+
+@dataclass(frozen=True)
+class Odometry:
+    """One frame's proprioception: time (s), wheel speed (m/s), gyro yaw rate (rad/s); None = not measured."""
+
+    t: float
+    speed: float | None
+    yaw_rate: float | None
+
+
+@dataclass(frozen=True)
+class GpsFix:
+    """A GPS/INS reading: latitude, longitude (degrees) and INS heading (rad from east, CCW)."""
+
+    lat: float
+    lon: float
+    heading: float
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What one step saw and did, for reports.
+
+    prediction [K] and variance [K] (NaN for a deterministic head) are the policy's raw outputs;
+    control / fused_variance / n come from the fusion; latency_s is the whole step's wall time.
+    """
+
+    t: float
+    d: float
+    voxels: int
+    prediction: np.ndarray
+    variance: np.ndarray
+    control: float
+    fused_variance: float
+    n: int
+    progress: float | None
+    latency_s: float
+
+
+@dataclass
+class _RouteTrack:
+    """In-order matching of fixes to one route, as the cache matched a drive's fixes."""
+
+    mapper: RouteMapper
+    arc: np.ndarray = field(init=False)
+    progress: float | None = None
+
+    def __post_init__(self) -> None:
+        seg = np.linalg.norm(np.diff(self.mapper.route, axis=0), axis=1)
+        self.arc = np.concatenate([[0.0], np.cumsum(seg)])
+
+    def advance(self, xy: np.ndarray, window: float = 60.0) -> float:
+        """Match a fix within `window` m of the previous match (the first over the whole route)."""
+        route = self.mapper.route
+        if self.progress is None:
+            self.progress = float(match_to_route(xy[None], route)[0])
+        else:
+            lo = max(int(np.searchsorted(self.arc, self.progress - window)) - 1, 0)
+            hi = min(int(np.searchsorted(self.arc, self.progress + window)) + 1, len(route) - 1)
+            self.progress = float(self.arc[lo] + match_to_route(xy[None], route[lo:hi + 1])[0])
+        return self.progress
+
+
+def load_policy(path: str | os.PathLike) -> tuple[Policy, PrepareConfig | None]:
+    """A policy from a checkpoint: a dict with `policy_config` (PolicyConfig.to_dict()),
+    `state_dict` and, optionally, `prepare_config` (the training cache's PrepareConfig.to_json())."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(ckpt, dict) or not {"policy_config", "state_dict"} <= set(ckpt):
+        raise ValueError(f"{path} is not a policy checkpoint (needs policy_config and state_dict)")
+    policy = Policy(PolicyConfig.from_dict(ckpt["policy_config"]))
+    policy.load_state_dict(ckpt["state_dict"])
+    prepare = ckpt.get("prepare_config")
+    return policy, None if prepare is None else PrepareConfig.from_json(prepare)
+
+
+class Runtime:
+    """The deployed driver: `step(scan, odometry, gps, route)` -> curvature (1/m) once per frame.
+
+    policy: a policy module (module docstring; put in eval mode here) or a checkpoint path;
+    fusion: "none" (instantaneous control), "uniform" or "evidential"; prepare: the
+    PrepareConfig of the training cache (voxel size, range filter, K and spacing, map image;
+    default: the checkpoint's, else PrepareConfig()); variance: which NIG variance weights the
+    fusion. K and the spacing come from the policy's config when it has one.
+    """
+
+    def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
+                 prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
+                 odometry: OdometryEKF | None = None) -> None:
+        if isinstance(policy, (str, os.PathLike)):
+            policy, stored = load_policy(policy)
+            prepare = prepare or stored
+        self.prepare = prepare = prepare or PrepareConfig()
+        self.policy = policy.eval()
+        self.uses_map = bool(getattr(policy, "uses_map", False))
+        config = getattr(policy, "config", None)
+        k = getattr(config, "k", prepare.labels.k)
+        spacing = getattr(config, "spacing", prepare.labels.spacing)
+        if (k, spacing) != (prepare.labels.k, prepare.labels.spacing):
+            raise ValueError(f"the policy predicts {k} lookaheads {spacing} m apart but the samples "
+                             f"were prepared for {prepare.labels.k} at {prepare.labels.spacing} m")
+        self.fusion = EvidentialFusion(k, spacing, fusion, variance)
+        self._variance = epistemic_var if variance == "epistemic" else predictive_var
+        self.odometry = odometry if odometry is not None else OdometryEKF()
+        self.last: StepInfo | None = None
+        self._track: _RouteTrack | None = None
+
+    def reset(self) -> None:
+        """Forget the past (start-up, or after the safety driver handed back): fusion, EKF, route match."""
+        self.fusion.reset()
+        self.odometry.reset()
+        self._track = None
+        self.last = None
+
+    def _map(self, gps: GpsFix | None, route: RouteMapper | None) -> tuple[torch.Tensor, float | None]:
+        """The route map [1, 2, S, S] in [0, 1] (black without a fix) and the route progress."""
+        if route is None:
+            raise ValueError("this policy takes route maps: step() needs a route")
+        if self._track is None or self._track.mapper is not route:
+            self._track = _RouteTrack(route)
+        progress = self._track.progress
+        if gps is None or not all(math.isfinite(v) for v in (gps.lat, gps.lon, gps.heading)):
+            size = self.prepare.map.size
+            image = np.zeros((2, size, size), np.uint8)  # GPS lost: what the cache renders then
+        else:
+            progress = self._track.advance(route.fixes(gps.lat, gps.lon)[()])
+            image = route.render_frame(gps.lat, gps.lon, gps.heading, progress)
+        return torch.from_numpy(image)[None].to(torch.float32) / 255.0, progress
+
+    @torch.no_grad()
+    def step(self, scan: np.ndarray, odometry: Odometry, gps: GpsFix | None = None,
+             route: RouteMapper | None = None) -> float:
+        """The fused curvature command for this frame; details of the step in `self.last`.
+
+        scan: [N, >=4] points (x y z reflectance) in the sensor frame, possibly empty (a blackout).
+        """
+        start = time.perf_counter()
+        scan = np.asarray(scan, dtype=np.float32)
+        if scan.ndim != 2 or scan.shape[1] < 4:
+            raise ValueError(f"a scan is [N, 4] (x y z reflectance), got shape {scan.shape}")
+        cfg = self.prepare
+        coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
+        lidar = sparse_collate([coords], [feats])
+        maps, progress = self._map(gps, route) if self.uses_map else (None, None)
+        x, nig = self.policy(lidar, maps)
+        x = x.reshape(-1).double().numpy()
+        nig_np = None if nig is None else tuple(p.reshape(-1).double().numpy() for p in nig)
+        if not np.isfinite(x).all():
+            raise RuntimeError(f"the policy returned a non-finite control {x}")
+        est = self.odometry.step(odometry.t, odometry.speed, odometry.yaw_rate)
+        fused = self.fusion.update(est.d, x, nig_np)
+        variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
+        self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
+                             fused.variance, fused.n, progress, time.perf_counter() - start)
+        return fused.control

@@ -1,0 +1,154 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from lidarnav.data.dataset import PrepareConfig
+from lidarnav.data.labels import LabelConfig
+from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
+from lidarnav.data.routemap import RouteMapper
+from lidarnav.deploy import GpsFix, Odometry, Runtime
+from lidarnav.models import Policy, PolicyConfig, nig_from_raw
+from lidarnav.sparse import global_avg_pool
+
+K = 4
+PREP = PrepareConfig(labels=LabelConfig(k=K))
+
+
+class StandIn(nn.Module):
+    """A tiny hybrid policy for wiring tests: pooled voxel features -> K controls and NIG."""
+
+    def __init__(self, uses_map: bool = False):
+        super().__init__()
+        torch.manual_seed(0)
+        self.lin = nn.Linear(4, 5 * K)
+        self.uses_map = uses_map
+        self.seen = []  # (voxels, route map) per call
+
+    def forward(self, lidar, route_map=None):
+        self.seen.append((lidar.feats.shape[0], route_map))
+        out = self.lin(global_avg_pool(lidar))
+        return out[:, :K], nig_from_raw(out[:, K:].reshape(-1, K, 4))
+
+
+def _scan(rng, n=3000):
+    xyz = rng.uniform(-30, 30, (n, 3)) * np.array([1, 1, 0.1])
+    return np.column_stack([xyz, rng.uniform(0, 1, n)]).astype(np.float32)
+
+
+def test_fused_control_is_the_inverse_variance_mean_over_distance_bins():
+    rng = np.random.default_rng(0)
+    rt = Runtime(StandIn(), fusion="evidential", prepare=PREP)
+    history = []
+    for i in range(8):  # 10 m/s at 10 Hz: one lookahead bin (1 m) per frame
+        u = rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0))
+        info = rt.last
+        assert math.isfinite(u) and info.d == pytest.approx(i, abs=0.05)
+        history.append((info.prediction, info.variance))
+        xs = [history[i - k][0][k] for k in range(K) if i - k >= 0]
+        lam = [1 / history[i - k][1][k] for k in range(K) if i - k >= 0]
+        assert info.n == min(i + 1, K)
+        assert u == pytest.approx(np.dot(lam, xs) / np.sum(lam), rel=1e-9)
+        assert info.latency_s > 0
+
+
+def test_uniform_and_none_modes():
+    rng = np.random.default_rng(1)
+    scans = [_scan(rng) for _ in range(5)]
+    out = {}
+    for mode in ("none", "uniform"):
+        rt = Runtime(StandIn(), fusion=mode, prepare=PREP)
+        preds = []
+        for i, s in enumerate(scans):
+            u = rt.step(s, Odometry(0.1 * i, 10.0, 0.0))
+            preds.append(rt.last.prediction)
+        out[mode] = (u, preds)
+    u, preds = out["none"]
+    assert u == pytest.approx(preds[-1][0])
+    u, preds = out["uniform"]
+    assert u == pytest.approx(np.mean([preds[4 - k][k] for k in range(K)]))
+
+
+def test_blackout_and_reset():
+    rng = np.random.default_rng(2)
+    rt = Runtime(StandIn(), prepare=PREP)
+    for i in range(5):
+        rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.01))
+    u = rt.step(np.zeros((0, 4), np.float32), Odometry(0.5, 10.0, 0.01))  # blackout
+    assert math.isfinite(u) and rt.last.voxels == 0 and rt.last.n == K
+    near = np.array([[1.0, 0.5, -0.3, 0.2]], np.float32)  # only points within 3 m
+    assert math.isfinite(rt.step(near, Odometry(0.6, 10.0, 0.01))) and rt.last.voxels == 0
+    rt.reset()
+    u = rt.step(_scan(rng), Odometry(5.0, 10.0, 0.0))
+    assert math.isfinite(u) and rt.last.n == 1 and rt.last.d == 0.0
+
+
+def test_scan_prepared_as_for_training():
+    rng = np.random.default_rng(3)
+    scan = _scan(rng, 5000)
+    scan[::50, 0] = np.nan
+    policy = StandIn()
+    Runtime(policy, prepare=PREP).step(scan, Odometry(0.0, 5.0, 0.0))
+    ok = np.isfinite(scan).all(1) & (np.linalg.norm(scan[:, :3], axis=1) >= 3.0)
+    expected = len(np.unique(np.floor(scan[ok, :3] / 0.2).astype(np.int64), axis=0))
+    assert policy.seen[-1][0] == expected
+
+
+def _straight_route(tmp_path):
+    proj = LocalProjection(48.2, 16.37)
+    xs = np.arange(-200.0, 201.0, 10.0)
+    lat, lon = proj.to_latlon(xs, np.zeros_like(xs))
+    nodes = [OsmNode(i + 1, float(a), float(o)) for i, (a, o) in enumerate(zip(lat, lon))]
+    ways = [OsmWay(1, [n.id for n in nodes], {"highway": "residential", "width": "7"})]
+    la, lo = proj.to_latlon(np.array([-250.0, 250.0]), np.array([-250.0, 250.0]))
+    osm = write_osm(tmp_path / "map.osm", nodes, ways, (float(la[0]), float(lo[0]), float(la[1]), float(lo[1])))
+    return RouteMapper(osm, np.stack([lat, lon], 1)), proj
+
+
+def test_route_map_follows_the_gps_fix(tmp_path):
+    route, proj = _straight_route(tmp_path)
+    policy = StandIn(uses_map=True)
+    rt = Runtime(policy, prepare=PREP)
+    rng = np.random.default_rng(4)
+    for i in range(3):
+        lat, lon = proj.to_latlon(np.array(10.0 * i), np.array(0.0))
+        rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0), GpsFix(float(lat), float(lon), 0.0), route)
+    image = policy.seen[-1][1][0, 1].numpy()  # route channel, heading east along the route
+    assert rt.last.progress == pytest.approx(220.0, abs=0.5)  # 200 m of route behind x = 0, then 20 m
+    assert image.shape == (64, 64) and image.max() == 1.0
+    assert image[:20, 31:33].mean() == 1.0  # the route runs straight ahead
+    assert image[-8:].max() == 0.0  # drawn from 20 m behind the car only (the map covers 40 m back)
+    rt.step(_scan(rng), Odometry(0.3, 10.0, 0.0), None, route)  # GPS lost: a black map
+    assert policy.seen[-1][1].max() == 0.0
+    with pytest.raises(ValueError, match="route"):
+        rt.step(_scan(rng), Odometry(0.4, 10.0, 0.0), None, None)
+
+
+def test_bad_input_and_mismatched_lookaheads():
+    rt = Runtime(StandIn(), prepare=PREP)
+    with pytest.raises(ValueError, match="scan"):
+        rt.step(np.zeros((10, 3), np.float32), Odometry(0.0, 1.0, 0.0))
+    with pytest.raises(ValueError, match="non-finite"):
+        rt.step(np.zeros((0, 4), np.float32), Odometry(math.nan, 1.0, 0.0))
+    with pytest.raises(ValueError, match="lookaheads"):
+        Runtime(Policy(PolicyConfig(map=False, k=10)), prepare=PREP)
+
+
+def test_real_policy_and_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    policy = Policy(PolicyConfig(map=False, k=K, hidden=(32,)))
+    path = tmp_path / "policy.pt"
+    torch.save({"policy_config": policy.config.to_dict(), "state_dict": policy.state_dict(),
+                "prepare_config": PREP.to_json()}, path)
+    scan = _scan(np.random.default_rng(5))
+    a = Runtime(policy, prepare=PREP).step(scan, Odometry(0.0, 8.0, 0.0))
+    loaded = Runtime(path)
+    assert loaded.prepare == PREP
+    b = loaded.step(scan, Odometry(0.0, 8.0, 0.0))
+    assert math.isfinite(a) and a == pytest.approx(b, rel=1e-6)
+    assert math.isfinite(loaded.step(np.zeros((0, 4), np.float32), Odometry(0.1, 8.0, 0.0)))
+    torch.save({"weights": 1}, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="checkpoint"):
+        Runtime(tmp_path / "bad.pt")
