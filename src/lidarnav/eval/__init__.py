@@ -1,0 +1,1 @@
+"""Closed-loop evaluation: scenarios, the loop, metrics, reports."""

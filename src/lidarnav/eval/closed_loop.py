@@ -1,0 +1,267 @@
+"""Closed-loop evaluation: the simulator's world, LiDAR, car and sensors drive a controller.
+
+Each frame (10 Hz) the car's sensors are read as on a real car: the LiDAR scan (with a failure
+injected by travelled distance, `sim.faults`), wheel speed, the IMU yaw rate and the coarse
+GPS/INS fix of the OXTS packet. The controller turns them into a curvature command; the car's
+speed follows the route's curvature speed profile (the policy steers only, as in the paper).
+The safety driver watches the car: when it is more than `max_offset` m from the lane centre or
+heads off by more than `max_heading` (metrics.needs_intervention), it puts the car back on the
+centre line, aligned with the lane, and resets the controller (fusion and EKF); driving goes on
+(or the episode ends, for recovery trials).
+
+Controllers: `PolicyController` wraps the deployment `Runtime` and sees only the sensors.
+`ExpertReference` is the simulator's own pure-pursuit expert steering from the true pose and the
+lane path; it is a reference that shows the harness works, not a learned model.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from lidarnav.data.osm import RoadNetwork, read_osm
+from lidarnav.data.routemap import MapConfig, RouteMapper
+from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
+from lidarnav.eval import metrics
+from lidarnav.sim.driver import DriverParams, ExpertDriver, LanePath
+from lidarnav.sim.faults import FaultConfig, FaultInjector
+from lidarnav.sim.lidar import LidarConfig, LidarSensor
+from lidarnav.sim.sensors import CoarseGps, OxtsSensor, WheelOdometry
+from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState
+from lidarnav.sim.world import World, build_world
+
+
+@dataclass(frozen=True)
+class Frame:
+    """What the car's sensors give at time t. `truth` is the simulator's state: only the
+    reference controller reads it."""
+
+    t: float
+    scan: np.ndarray
+    odometry: Odometry
+    gps: GpsFix
+    truth: VehicleState
+
+
+class Controller(Protocol):
+    """Something that steers: told the episode's route, reset by the safety driver, asked each frame."""
+
+    label: str
+
+    def begin(self, route: RouteMapper, path: LanePath) -> None: ...
+
+    def reset(self) -> None: ...
+
+    def control(self, frame: Frame) -> float: ...
+
+
+class PolicyController:
+    """A learned policy through the deployment Runtime: sensors and route in, curvature out."""
+
+    def __init__(self, runtime: Runtime, label: str) -> None:
+        self.runtime, self.label = runtime, label
+        self.route: RouteMapper | None = None
+
+    def begin(self, route: RouteMapper, path: LanePath) -> None:
+        self.route = route  # the lane path is the simulator's: the policy never sees it
+        self.runtime.reset()
+
+    def reset(self) -> None:
+        self.runtime.reset()
+
+    def control(self, frame: Frame) -> float:
+        return self.runtime.step(frame.scan, frame.odometry, frame.gps, self.route)
+
+
+class ExpertReference:
+    """The reference row: the simulator's expert (pure pursuit on the true pose, no wander)."""
+
+    label = "expert (reference: true pose, not learned)"
+
+    def __init__(self, params: DriverParams = DriverParams(wander_std=0.0)) -> None:
+        self.params = params
+        self.driver: ExpertDriver | None = None
+
+    def begin(self, route: RouteMapper, path: LanePath) -> None:
+        self.driver = ExpertDriver(path, np.random.default_rng(0), self.params)
+        self._started = False
+
+    def reset(self) -> None:
+        pass  # pure pursuit keeps no state worth forgetting
+
+    def control(self, frame: Frame) -> float:
+        if not self._started:  # the episode may start anywhere along the path
+            self.driver.s = self.driver.path.project(frame.truth.x, frame.truth.y)[0]
+            self._started = True
+        return self.driver.act(frame.truth).curvature
+
+
+@dataclass
+class Town:
+    """A simulated town ready to drive: its OSM file, road network, world mesh and LiDAR."""
+
+    osm: Path
+    network: RoadNetwork
+    world: World
+    lidar: LidarSensor
+
+    @classmethod
+    def load(cls, osm: str | Path, lidar: LidarConfig = LidarConfig(), seed: int = 0) -> Town:
+        network = read_osm(osm)
+        world = build_world(network, seed=seed)
+        return cls(Path(osm), network, world, LidarSensor(world, lidar))
+
+    def route_mapper(self, path: LanePath, config: MapConfig = MapConfig()) -> RouteMapper:
+        """The route as a navigation system hands it over: the centre-line polyline in lat/lon."""
+        lat, lon = self.network.projection.to_latlon(path.centreline[:, 0], path.centreline[:, 1])
+        return RouteMapper(self.osm, np.stack([lat, lon], axis=1), config)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Safety-driver thresholds, failures, the car and the speed profile of the closed loop."""
+
+    faults: FaultConfig | None = FaultConfig()
+    max_offset: float = metrics.MAX_OFFSET
+    max_heading: float = metrics.MAX_HEADING
+    stop_on_intervention: bool = False
+    vehicle: VehicleParams = VehicleParams()
+    speed: DriverParams = DriverParams()  # speed profile only (cruise, lateral-acceleration limit)
+    map: MapConfig = MapConfig()
+
+
+@dataclass
+class Episode:
+    """Per-frame record of one closed-loop run, and its interventions.
+
+    Arrays [F]: t, x, y (rear axle, m), s (route position, m), offset (m, left +), heading_error
+    (rad), distance (travelled, m), curvature (command, 1/m), prediction (x_0 of the policy; NaN
+    for the reference), variance (of x_0; NaN without one), latency (controller's s), fault
+    (failure kind or ""). interventions: (t, s, x, y) each. wall_s: wall time of the loop.
+    """
+
+    controller: str
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    s: np.ndarray
+    offset: np.ndarray
+    heading_error: np.ndarray
+    distance: np.ndarray
+    curvature: np.ndarray
+    prediction: np.ndarray
+    variance: np.ndarray
+    latency: np.ndarray
+    fault: list[str]
+    interventions: list[tuple[float, float, float, float]]
+    wall_s: float
+    junctions: list[tuple[float, float, int]] = field(default_factory=list)  # (s, turn, node)
+
+    @property
+    def distance_m(self) -> float:
+        return float(self.distance[-1]) if len(self.distance) else 0.0
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t[-1] - self.t[0]) + 0.1 if len(self.t) else 0.0
+
+    @property
+    def realtime_factor(self) -> float:
+        """Simulated seconds per wall second."""
+        return self.duration_s / self.wall_s if self.wall_s > 0 else math.nan
+
+
+def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
+                config: LoopConfig = LoopConfig(), start_s: float = 0.0, rotation: float = 0.0,
+                distance_m: float | None = None, duration_s: float | None = None) -> Episode:
+    """Drive `controller` along `path` from arc length start_s, yaw rotated by `rotation` rad
+    (CCW +), until `distance_m` metres of route progress or `duration_s` seconds (or the route's
+    end). `seed` fixes all sensor noise and the failures: the same arguments give the same run."""
+    if distance_m is None and duration_s is None:
+        raise ValueError("give distance_m or duration_s")
+    rng_speed, rng_imu, rng_gps, rng_wheel, rng_lidar, rng_fault = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
+    params = config.vehicle
+    speed_driver = ExpertDriver(path, rng_speed, config.speed)  # its speed profile only
+    speed_driver.s = start_s
+    (x0, y0), yaw0 = path.at(start_s)
+    start_speed = float(speed_driver.speed_profile[int(np.searchsorted(path.s, start_s))])
+    car = Vehicle(params, x=float(x0), y=float(y0), yaw=yaw0 + rotation, speed=start_speed)
+    ins = OxtsSensor(town.network.projection, rng_imu, gps=CoarseGps(rng_gps))
+    wheel = WheelOdometry(rng_wheel)
+    faults = FaultInjector(config.faults, int(rng_fault.integers(2**31))) if config.faults else None
+    controller.begin(town.route_mapper(path, config.map), path)
+    end_s = min(start_s + (distance_m if distance_m is not None else math.inf),
+                path.length - config.speed.max_lookahead)
+    t_end = math.inf if duration_s is None else duration_s
+    rows: dict[str, list] = {k: [] for k in ("t", "x", "y", "s", "offset", "heading_error", "distance",
+                                             "curvature", "prediction", "variance", "latency", "fault")}
+    interventions: list[tuple[float, float, float, float]] = []
+    progress = start_s
+    half = params.wheelbase / 2.0  # the sensor stands above the car's centre
+    wall = time.perf_counter()
+    while True:
+        state = car.state
+        s, offset, lane_heading = path.project(state.x, state.y, progress)
+        progress = max(progress, s)
+        if progress >= end_s or state.t >= t_end:
+            break
+        heading_error = metrics.wrap_angle(state.yaw - lane_heading)
+        if metrics.needs_intervention(offset, heading_error, config.max_offset, config.max_heading):
+            interventions.append((state.t, progress, state.x, state.y))
+            if config.stop_on_intervention:
+                break
+            (px, py), th = path.at(progress)
+            state = car.place(float(px), float(py), th)
+            controller.reset()
+            offset, heading_error = 0.0, 0.0
+        speed = speed_driver.act(state).speed
+        cx, cy = state.x + half * math.cos(state.yaw), state.y + half * math.sin(state.yaw)
+        pose = town.world.pose_on_ground(cx, cy, state.yaw)
+        scan = town.lidar.scan(pose, rng_lidar)
+        fault = None
+        if faults is not None:
+            scan, fault = faults.apply(scan, state.distance)
+        packet = ins.packet(state, z=pose[2], roll=pose[5], pitch=pose[4])
+        frame = Frame(state.t, scan, Odometry(state.t, wheel.measure(state.speed), float(packet["wz"])),
+                      GpsFix(float(packet["lat"]), float(packet["lon"]), float(packet["yaw"])), state)
+        tic = time.perf_counter()
+        kappa = controller.control(frame)
+        latency = time.perf_counter() - tic
+        info = getattr(getattr(controller, "runtime", None), "last", None)
+        for key, value in (("t", state.t), ("x", state.x), ("y", state.y), ("s", progress),
+                           ("offset", offset), ("heading_error", heading_error),
+                           ("distance", state.distance), ("curvature", kappa),
+                           ("prediction", info.prediction[0] if info else math.nan),
+                           ("variance", info.variance[0] if info else math.nan),
+                           ("latency", info.latency_s if info else latency), ("fault", fault or "")):
+            rows[key].append(value)
+        car.step(kappa, speed)
+    wall = time.perf_counter() - wall
+    arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k != "fault"}
+    junctions = [(j.s, j.turn, j.node) for j in path.junctions if start_s <= j.s <= progress]
+    return Episode(controller.label, fault=rows["fault"], interventions=interventions, wall_s=wall,
+                   junctions=junctions, **arrays)
+
+
+def episode_metrics(ep: Episode) -> dict[str, float]:
+    """The lane-keeping figures of an episode (metrics.py definitions)."""
+    mean_off, max_off = metrics.offset_stats(ep.offset)
+    after_reset = {round(t, 6) for t, *_ in ep.interventions}
+    valid = np.array([round(t, 6) not in after_reset for t in ep.t[1:]], dtype=bool)
+    return {
+        "distance_m": ep.distance_m,
+        "duration_s": ep.duration_s,
+        "interventions": len(ep.interventions),
+        "interventions_per_km": metrics.interventions_per_km(len(ep.interventions), ep.distance_m),
+        "mean_offset_m": mean_off,
+        "max_offset_m": max_off,
+        "smoothness": metrics.curvature_smoothness(ep.curvature, valid),
+        "realtime_factor": ep.realtime_factor,
+        "latency_ms_median": float(np.median(ep.latency) * 1000) if len(ep.latency) else math.nan,
+    }

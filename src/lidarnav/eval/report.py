@@ -1,0 +1,193 @@
+"""Evaluation reports: tables (markdown) and plots (PNG) from the results of `lidarnav drive`.
+
+Results are the JSON the drive command writes: `results` (one record per episode, see
+`lidarnav.eval.commands.episode_record`) and `towns` (road polylines per town, for the maps).
+Every figure in the tables is a metrics.py definition, aggregated as mean +- standard deviation
+over the seeds (metrics.mean_spread).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from lidarnav.eval import metrics
+
+
+def _fmt(values, digits: int = 2) -> str:
+    mean, std, n = metrics.mean_spread(values)
+    return "n/a" if n == 0 else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
+def _groups(results: list[dict], suite: str, keys: tuple[str, ...]) -> dict[tuple, list[dict]]:
+    out: dict[tuple, list[dict]] = defaultdict(list)
+    for r in results:
+        if r["suite"] == suite:
+            out[tuple(r[k] for k in keys)].append(r)
+    return dict(out)
+
+
+def lane_table(results: list[dict]) -> str:
+    """Interventions per km, offsets, smoothness and speed per controller and failure setting."""
+    rows = []
+    for (ctrl, failures), group in sorted(_groups(results, "lane", ("controller", "failures")).items()):
+        m = [g["metrics"] for g in group]
+        km = sum(x["distance_m"] for x in m) / 1000.0
+        rows.append([ctrl, failures, str(len(group)), f"{km:.2f}",
+                     _fmt([x["interventions_per_km"] for x in m], 1),
+                     _fmt([x["mean_offset_m"] for x in m]), _fmt([x["max_offset_m"] for x in m]),
+                     _fmt([1000 * x["smoothness"] for x in m]), _fmt([x["realtime_factor"] for x in m]),
+                     _fmt([x["latency_ms_median"] for x in m], 0)])
+    return _table(["controller", "LiDAR failures", "runs", "km", "interventions / km",
+                   "mean offset (m)", "max offset (m)", "roughness (1e-3 /m per frame)",
+                   "sim s / wall s", "step latency (ms)"], rows)
+
+
+def recovery_table(results: list[dict]) -> str:
+    """Recovery success per controller and direction; spread over seeds."""
+    rows = []
+    for (ctrl, direction), group in sorted(_groups(results, "recovery", ("controller", "direction")).items()):
+        by_seed: dict[int, list[bool]] = defaultdict(list)
+        for g in group:
+            by_seed[g["seed"]].append(g["recovery"]["success"])
+        rows.append([ctrl, direction, str(len(group)),
+                     f"{np.mean([g['recovery']['success'] for g in group]):.2f}",
+                     _fmt([float(np.mean(v)) for v in by_seed.values()]),
+                     _fmt([g["recovery"]["time_s"] for g in group], 1)])
+    return _table(["controller", "direction", "trials", "success rate", "per-seed rate",
+                   "time to stable (s)"], rows)
+
+
+def _rate(successes: list[bool]) -> str:
+    return f"{np.mean(successes):.2f} ({len(successes)})" if successes else "-"
+
+
+def intersection_tables(results: list[dict]) -> str:
+    """Intersection success per maneuver and per intersection (node of the test track)."""
+    groups = _groups(results, "intersections", ("controller",))
+    out = []
+    for key in ("maneuver", "node"):
+        names = sorted({j[key] for g in groups.values() for r in g for j in r["junctions"]})
+        rows = []
+        for (ctrl,), group in sorted(groups.items()):
+            passes = [j for r in group for j in r["junctions"]]
+            rows.append([ctrl, _rate([j["success"] for j in passes])]
+                        + [_rate([j["success"] for j in passes if j[key] == n]) for n in names])
+        out.append(f"Success per {key} (rate and passages):\n\n"
+                   + _table(["controller", "all"] + [str(n) for n in names], rows))
+    return "\n\n".join(out)
+
+
+def _save(fig, out: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    tmp = out.with_name(out.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
+
+
+def plot_trajectory(record: dict, roads: list, out: Path) -> Path:
+    """The driven path on the town's roads, coloured by the commanded curvature; interventions as crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    tr = record["trace"]
+    xy = np.column_stack([tr["x"], tr["y"]])
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.add_collection(LineCollection([np.asarray(r) for r in roads], colors="#bbbbbb", linewidths=4))
+    seg = np.stack([xy[:-1], xy[1:]], 1)
+    kappa = np.asarray(tr["curvature"])
+    lim = max(float(np.abs(kappa).max()), 1e-3)
+    lc = LineCollection(seg, array=kappa[:-1], cmap="coolwarm", norm=plt.Normalize(-lim, lim), linewidths=2)
+    ax.add_collection(lc)
+    fig.colorbar(lc, ax=ax, shrink=0.7, label="curvature command (1/m)")
+    if record["interventions"]:
+        iv = np.asarray(record["interventions"])
+        ax.scatter(iv[:, 2], iv[:, 3], marker="x", s=60, c="k", zorder=3, label="intervention")
+        ax.legend(loc="upper right")
+    pad = 40.0
+    ax.set_xlim(xy[:, 0].min() - pad, xy[:, 0].max() + pad)
+    ax.set_ylim(xy[:, 1].min() - pad, xy[:, 1].max() + pad)
+    ax.set_aspect("equal")
+    ax.set_title(f"{record['controller']}, failures {record['failures']}: {record['scenario']}", fontsize=9)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    return _save(fig, out)
+
+
+def plot_uncertainty(record: dict, out: Path) -> Path:
+    """Variance of the instantaneous prediction over distance, LiDAR failure windows shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = record["trace"]
+    d = np.asarray(tr["distance"])
+    var = np.asarray(tr["variance"], dtype=float)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5), sharex=True)
+    failing = np.asarray(tr["fault"], dtype=bool)
+    for ax in (a1, a2):
+        edges = np.flatnonzero(np.diff(np.r_[0, failing.astype(int), 0]))
+        for lo, hi in zip(edges[::2], edges[1::2]):
+            ax.axvspan(d[lo], d[min(hi, len(d) - 1)], color="#f4a582", alpha=0.6, lw=0)
+    if np.isfinite(var).any():
+        a1.semilogy(d, var, lw=1)
+    a1.set_ylabel("Var[x_0] (1/m²)")
+    a2.plot(d, tr["prediction"], lw=0.8, label="x_0 (instantaneous)")
+    a2.plot(d, tr["curvature"], lw=1.2, label="command (fused)")
+    a2.set_ylabel("curvature (1/m)")
+    a2.set_xlabel("travelled distance (m); shaded: LiDAR failure")
+    a2.legend(fontsize=8)
+    a1.set_title(f"{record['controller']}: {record['scenario']}", fontsize=9)
+    return _save(fig, out)
+
+
+def write_report(data: dict, out: str | os.PathLike) -> Path:
+    """Write README.md and the plots for drive results into folder `out`; returns the markdown path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = data["results"]
+    parts = ["# Closed-loop evaluation", ""]
+    if data.get("note"):
+        parts += [data["note"], ""]
+    suites = {r["suite"] for r in results}
+    if "lane" in suites:
+        parts += ["## Lane-stable", "", lane_table(results), ""]
+    if "recovery" in suites:
+        parts += ["## Recovery", "", recovery_table(results), ""]
+    if "intersections" in suites:
+        parts += ["## Intersections", "", intersection_tables(results), ""]
+    sim = sum(r["metrics"]["duration_s"] for r in results)
+    wall = sum(r["wall_s"] for r in results)
+    parts += [f"Closed-loop speed: {sim:.0f} simulated s in {wall:.0f} wall s "
+              f"({sim / wall if wall else float('nan'):.2f} simulated s per wall s).", ""]
+    shown = set()
+    for i, r in enumerate(results):
+        key = (r["suite"], r["controller"], r["failures"])
+        if r["suite"] == "recovery" or key in shown:
+            continue
+        shown.add(key)
+        name = f"{i:03d}-{r['suite']}"
+        plot_trajectory(r, data["towns"][r["town"]], out / f"{name}-trajectory.png")
+        plot_uncertainty(r, out / f"{name}-uncertainty.png")
+        parts += [f"### {r['controller']}, failures {r['failures']} ({r['scenario']})", "",
+                  f"![trajectory]({name}-trajectory.png)", "", f"![uncertainty]({name}-uncertainty.png)", ""]
+    md = out / "README.md"
+    tmp = md.with_name("README.md.tmp")
+    tmp.write_text("\n".join(parts))
+    os.replace(tmp, md)
+    return md

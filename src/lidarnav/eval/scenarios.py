@@ -1,0 +1,154 @@
+"""The evaluation suites: lane-stable driving, recovery from near-crash rotations, intersections.
+
+  lane           random routes on held-out test towns (seed i drives test town i % towns),
+                 `lane_m` metres each, with or without a LiDAR failure every 50 m;
+  recovery       start on the lane centre of a straight stretch, rotated clockwise (-) or
+                 counter-clockwise (+) by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The
+                 heading rule would fire at once (the start is beyond pi/10 by construction), so
+                 the safety driver steps in only when the car leaves the road (2.5 m off the
+                 lane centre) or turns across it (pi/2); a trial succeeds when the car is
+                 stable within 10 s (metrics.recovery_success);
+  intersections  one route on the test track through every junction, turning left, right or
+                 going straight, greedily towards the nearest junction not yet passed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lidarnav.eval.closed_loop import LoopConfig
+from lidarnav.sim.driver import DriverParams, LanePath, lane_path, random_route
+from lidarnav.sim.faults import FaultConfig
+from lidarnav.sim.town import test_town, test_track
+
+SUITES = ("lane", "recovery", "intersections")
+LEG_NODES = 6
+RECOVERY_ANGLES_DEG = (10.0, 20.0, 30.0)
+RECOVERY_CONFIG = LoopConfig(faults=None, max_offset=2.5, max_heading=math.pi / 2,
+                             stop_on_intervention=True, speed=DriverParams(cruise_speed=5.0))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One closed-loop run: which town, which route, where and how it starts, how long it lasts."""
+
+    suite: str
+    name: str
+    town: str  # "test-<i>" or "track"
+    seed: int  # route and sensor noise
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    distance_m: float | None = None
+    duration_s: float | None = None
+    rotation: float = 0.0  # rad, counter-clockwise positive
+    straight_start: bool = False  # start where the route runs straightest (recovery)
+
+    def write_town(self, folder: Path) -> Path:
+        """Write this scenario's town as OSM into `folder` (once per town name)."""
+        out = Path(folder) / f"{self.town}.osm"
+        if not out.exists():
+            if self.town == "track":
+                test_track(out)
+            else:
+                test_town(int(self.town.split("-")[1]), out)
+        return out
+
+    def plan(self, graph) -> list[tuple[LanePath, float]]:
+        """The legs to drive: lane paths and the arc length to start each at.
+
+        The junction tour is driven in legs of `LEG_NODES` roads, overlapping by one road so that
+        every junction is inside some leg (lane_path places junctions by the summed road lengths,
+        a guess that drifts on long routes).
+        """
+        rng = np.random.default_rng([self.seed, SUITES.index(self.suite)])
+        if self.suite == "intersections":
+            tour = junction_tour(graph, rng)
+            starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
+            return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
+        length = self.distance_m if self.distance_m is not None else 200.0
+        path = lane_path(graph, random_route(graph, rng, length + 100.0))
+        return [(path, straightest_start(path, 60.0) if self.straight_start else 0.0)]
+
+
+def straightest_start(path: LanePath, ahead: float) -> float:
+    """The arc length (m) whose next `ahead` metres have the least peak |curvature|."""
+    step = float(path.s[1] - path.s[0])
+    n = max(int(ahead / step), 1)
+    k = np.abs(path.curvature)
+    if len(k) <= n:
+        return 0.0
+    peak = np.array([k[i:i + n].max() for i in range(0, len(k) - n, 4)])
+    return float(path.s[4 * int(np.argmin(peak))])
+
+
+def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list[int]:
+    """A walk over the graph that passes every junction (>= 3 streets) it can reach, never turning back.
+
+    At each node it takes the next road towards the nearest junction not yet passed (ties drawn
+    from rng); the walk ends when all are passed, one road beyond the last.
+    """
+    import networkx as nx
+
+    und = nx.Graph(graph.to_undirected())
+    und.remove_edges_from(list(nx.selfloop_edges(und)))
+    core = nx.k_core(und, 2)
+    if core.number_of_nodes() == 0:
+        raise ValueError("the road graph has no loop to drive around")
+    junctions = {n for n in core if core.degree(n) >= 3}
+    dist = dict(nx.all_pairs_shortest_path_length(core))
+    node = min(junctions or core)
+    route, prev, todo = [node], None, junctions - {node}
+    # junction passages are interior route nodes: keep going one road past the last junction
+    for _ in range(max_steps):
+        options = sorted(v for v in graph.successors(node) if v in core and v not in (prev, node))
+        if not options or (not todo and route[-1] not in junctions):
+            break
+        if todo:
+            near = [min(dist[v].get(j, math.inf) for j in todo) for v in options]
+            options = [v for v, d in zip(options, near) if d == min(near)]
+        prev, node = node, options[int(rng.integers(len(options)))]
+        route.append(node)
+        todo.discard(node)
+    return route
+
+
+def lane_scenarios(seeds: int, failures: bool, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
+    """Lane-stable runs, seed i on test town i % towns."""
+    loop = LoopConfig(faults=FaultConfig() if failures else None)
+    tag = "every50m" if failures else "none"
+    for seed in range(seeds):
+        yield Scenario("lane", f"lane-{tag}-seed{seed}", f"test-{seed % towns}", seed, loop, distance_m=lane_m)
+
+
+def recovery_scenarios(seeds: int, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[Scenario]:
+    """Recovery trials: each seed and angle, clockwise and counter-clockwise."""
+    for seed in range(seeds):
+        for angle in angles_deg:
+            for sign, direction in ((-1.0, "cw"), (1.0, "ccw")):
+                yield Scenario("recovery", f"recovery-{direction}-{angle:g}deg-seed{seed}",
+                               f"test-{seed % 3}", seed, RECOVERY_CONFIG, distance_m=200.0,
+                               duration_s=12.0, rotation=sign * math.radians(angle), straight_start=True)
+
+
+def intersection_scenarios(seeds: int, failures: bool = False) -> Iterator[Scenario]:
+    """The junction tour of the test track, once per seed (sensor noise and wander differ)."""
+    loop = LoopConfig(faults=FaultConfig() if failures else None)
+    for seed in range(seeds):
+        yield Scenario("intersections", f"intersections-seed{seed}", "track", seed, loop, distance_m=math.inf)
+
+
+def suite_scenarios(suite: str, seeds: int, failures: bool, lane_m: float = 500.0) -> list[Scenario]:
+    """The scenarios of one suite ("lane", "recovery", "intersections") or of "all"."""
+    if suite == "all":
+        return [s for name in SUITES for s in suite_scenarios(name, seeds, failures, lane_m)]
+    if suite == "lane":
+        return list(lane_scenarios(seeds, failures, lane_m))
+    if suite == "recovery":
+        return list(recovery_scenarios(seeds))
+    if suite == "intersections":
+        return list(intersection_scenarios(seeds, failures))
+    raise ValueError(f"unknown suite {suite!r}; choose from {SUITES + ('all',)}")

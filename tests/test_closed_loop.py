@@ -1,0 +1,121 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
+
+from lidarnav.data.dataset import PrepareConfig  # noqa: E402
+from lidarnav.data.labels import LabelConfig  # noqa: E402
+from lidarnav.deploy import Runtime  # noqa: E402
+from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Town,  # noqa: E402
+                                       episode_metrics, run_episode)
+from lidarnav.eval.commands import episode_record  # noqa: E402
+from lidarnav.eval.report import write_report  # noqa: E402
+from lidarnav.eval.scenarios import Scenario, junction_tour  # noqa: E402
+from lidarnav.models import nig_from_raw  # noqa: E402
+from lidarnav.sim.driver import lane_path, random_route  # noqa: E402
+from lidarnav.sim.faults import FaultConfig  # noqa: E402
+from lidarnav.sim.lidar import LidarConfig  # noqa: E402
+from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
+from lidarnav.sparse import global_avg_pool  # noqa: E402
+
+THIN = LidarConfig(azimuth_steps=60)  # a thin scan keeps the loop quick
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory):
+    osm = write_town(tmp_path_factory.mktemp("town") / "tiny.osm", 0, "test", TownSpec(cols=3, rows=3, houses=False))
+    return Town.load(osm, THIN)
+
+
+@pytest.fixture(scope="module")
+def path(town):
+    graph = town.network.graph()
+    return lane_path(graph, random_route(graph, np.random.default_rng(0), 400.0))
+
+
+class Constant:
+    """Hand-made controller: always the same curvature (drives off a straight lane)."""
+
+    label = "constant"
+
+    def __init__(self, kappa):
+        self.kappa, self.resets = kappa, 0
+
+    def begin(self, route, path):
+        pass
+
+    def reset(self):
+        self.resets += 1
+
+    def control(self, frame):
+        return self.kappa
+
+
+def test_reference_controller_keeps_its_lane_with_failures_every_50m(town, path):
+    ep = run_episode(town, path, ExpertReference(), seed=3, distance_m=150.0)
+    m = episode_metrics(ep)
+    assert m["interventions"] == 0 and m["distance_m"] > 140.0
+    assert m["max_offset_m"] < 0.5
+    # failures start at 50 and 100 m, five frames each
+    faulty = np.asarray([bool(f) for f in ep.fault])
+    assert faulty.sum() == 10 and ep.distance[faulty].min() >= 50.0
+    assert m["realtime_factor"] > 0
+    again = run_episode(town, path, ExpertReference(), seed=3, distance_m=150.0)
+    assert np.array_equal(ep.x, again.x) and ep.fault == again.fault
+
+
+def test_safety_driver_puts_the_car_back_on_the_centre_line(town, path):
+    ctrl = Constant(0.05)  # a 20 m circle: leaves the lane within a few metres
+    ep = run_episode(town, path, ctrl, seed=0, config=LoopConfig(faults=None), distance_m=80.0)
+    assert len(ep.interventions) >= 3 and ctrl.resets == len(ep.interventions)
+    for t, s, *_ in ep.interventions:
+        i = int(np.flatnonzero(np.isclose(ep.t, t))[0])
+        assert ep.offset[i] == 0.0 and ep.heading_error[i] == 0.0
+        assert abs(ep.offset[i - 1]) <= 1.0 and abs(ep.heading_error[i - 1]) <= math.pi / 10
+    # the loop went on to the end of the distance despite the interventions
+    assert ep.s[-1] > ep.s[0] + 75.0
+    stop = run_episode(town, path, Constant(0.05), seed=0,
+                       config=LoopConfig(faults=None, stop_on_intervention=True), distance_m=80.0)
+    assert len(stop.interventions) == 1 and len(stop.t) < len(ep.t)
+
+
+class StandIn(nn.Module):
+    """A tiny untrained hybrid policy: only the wiring is under test here."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.lin = nn.Linear(4, 25)
+        nn.init.zeros_(self.lin.weight)
+
+    def forward(self, lidar, route_map=None):
+        out = self.lin(global_avg_pool(lidar))
+        return out[:, :5], nig_from_raw(out[:, 5:].reshape(-1, 5, 4))
+
+
+def test_runtime_drives_through_blackouts_and_the_report_is_written(town, path, tmp_path):
+    runtime = Runtime(StandIn(), "evidential", PrepareConfig(labels=LabelConfig(k=5)))
+    loop = LoopConfig(faults=FaultConfig(kinds=("blackout",), every_m=10.0, frames=3))
+    ep = run_episode(town, path, PolicyController(runtime, "stand-in"), seed=1, config=loop, distance_m=30.0)
+    assert np.isfinite(ep.curvature).all() and np.isfinite(ep.variance).all()
+    assert sum(f == "blackout" for f in ep.fault) >= 6
+    sc = Scenario("lane", "lane-test", "tiny", 1, loop, distance_m=30.0)
+    data = {"results": [episode_record(sc, ep, "evidential")],
+            "towns": {"tiny": [r.xy.tolist() for r in town.network.roads]}}
+    md = write_report(data, tmp_path / "report")
+    text = md.read_text()
+    assert "stand-in" in text and "interventions / km" in text
+    assert len(list((tmp_path / "report").glob("*.png"))) == 2
+
+
+def test_junction_tour_passes_every_junction(town):
+    graph = town.network.graph()
+    tour = junction_tour(graph, np.random.default_rng(0))
+    degree = {n: len(set(graph.successors(n)) | set(graph.predecessors(n))) for n in graph}
+    junctions = {n for n, d in degree.items() if d >= 3}
+    assert junctions <= set(tour[1:-1]) | {tour[0]}
+    assert all(b != a2 for a2, b in zip(tour[:-2], tour[2:]))  # never turns back

@@ -1,0 +1,51 @@
+import math
+
+import numpy as np
+import pytest
+
+from lidarnav.eval import metrics
+
+
+def test_intervention_rule_on_hand_made_samples():
+    offset = np.array([0.0, 0.99, -1.01, 0.2, 0.0, 0.0])
+    heading = np.array([0.0, 0.0, 0.0, math.pi / 10 + 0.01, -math.pi / 10 + 0.01, 2 * math.pi + 0.4])
+    assert metrics.needs_intervention(offset, heading).tolist() == [False, False, True, True, False, True]
+    assert metrics.wrap_angle(2 * math.pi + 0.4) == pytest.approx(0.4)
+
+
+def test_per_km_offsets_and_smoothness():
+    assert metrics.interventions_per_km(3, 1500.0) == pytest.approx(2.0)
+    assert math.isnan(metrics.interventions_per_km(0, 0.0))
+    with pytest.raises(ValueError):
+        metrics.interventions_per_km(-1, 10.0)
+    assert metrics.offset_stats(np.array([0.5, -1.5, 1.0])) == pytest.approx((1.0, 1.5))
+    k = np.array([0.0, 0.01, 0.03, 0.0])  # changes 0.01, 0.02, -0.03
+    assert metrics.curvature_smoothness(k) == pytest.approx(math.sqrt((1e-4 + 4e-4 + 9e-4) / 3))
+    assert metrics.curvature_smoothness(k, np.array([True, False, True])) == pytest.approx(math.sqrt(5e-4))
+    with pytest.raises(ValueError):
+        metrics.curvature_smoothness(k, np.array([True]))
+
+
+def test_recovery_needs_a_held_stable_stretch_in_time():
+    t = np.arange(0, 12.05, 0.1)
+    offset = np.where(t < 3.0, 1.5, 0.1)  # stable from t = 3 s on
+    heading = np.zeros_like(t)
+    assert metrics.recovery_time(t, offset, heading) == pytest.approx(3.0)
+    assert metrics.recovery_success(t, offset, heading, intervened=False)
+    assert not metrics.recovery_success(t, offset, heading, intervened=True)
+    late = np.where(t < 10.5, 1.5, 0.1)  # stable only from 10.5 s: too late
+    assert not metrics.recovery_success(t, late, heading, intervened=False)
+    short = offset.copy()
+    short[(t > 4.0) & (t < 4.5)] = 0.8  # broken before 2 s were held: the clock restarts at 4.5 s
+    assert metrics.recovery_time(t, short, heading) == pytest.approx(4.5)
+    assert math.isnan(metrics.recovery_time(t, np.where(t < 11.0, 1.0, 0.0), heading))  # hold cut off
+
+
+def test_maneuvers_junctions_and_spread():
+    assert [metrics.maneuver_of(a) for a in (1.2, -1.2, 0.1)] == ["left", "right", "straight"]
+    ok = metrics.junction_success([50.0, 120.0, 300.0], [65.0, 141.0])
+    assert ok.tolist() == [False, True, True]
+    assert metrics.junction_success([10.0], []).tolist() == [True]
+    mean, std, n = metrics.mean_spread([1.0, 3.0, math.nan])
+    assert (mean, n) == (2.0, 2) and std == pytest.approx(math.sqrt(2.0))
+    assert metrics.mean_spread([])[2] == 0
