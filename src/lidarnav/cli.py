@@ -14,6 +14,7 @@ COMMANDS = [
     ("lidarnav.sim.simulate", "add_simulate"),
     ("lidarnav.data.dataset", "add_prepare"),
     ("lidarnav.data.rosbag", "add_bag"),
+    ("lidarnav.eval.efficiency", "add_bench"),
     ("lidarnav.eval.commands", "add_drive"),
     ("lidarnav.eval.commands", "add_report"),
     ("lidarnav.eval.commands", "add_demo"),

@@ -1,0 +1,126 @@
+"""The policy: a LiDAR encoder, optionally a route-map encoder, and the control head.
+
+One class, built from a `PolicyConfig`, serves training, deployment and evaluation:
+
+    policy = Policy(PolicyConfig(backbone="fastlidarnet", map=True, head="hybrid"))
+    out = policy(lidar, route_map)        # SparseTensor, float [B, 2, H, W] in [0, 1]
+    out.x                                  # [B, K] curvature (1/m) at k * spacing metres ahead
+    out.nig.gamma, out.nig.nu, ...         # [B, K] each (hybrid head), for hybrid_loss and fusion
+
+The LiDAR features (pooled) and the map features are concatenated before the fully connected
+layers. `policy.config.to_dict()` is a plain dict for checkpoints; `PolicyConfig.from_dict`
+reads it back.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Literal
+
+import torch
+from torch import nn
+
+from lidarnav import sparse
+
+from .fastlidarnet import FastLiDARNetBackbone
+from .heads import HEAD_KINDS, ControlHead, HeadKind, PolicyOutput
+from .mapnet import MapEncoder
+from .minknet import MinkNetBackbone
+from .pointnet import PointNetEncoder
+
+BackboneKind = Literal["fastlidarnet", "pointnet", "minknet"]
+BACKBONES = {"fastlidarnet": FastLiDARNetBackbone, "pointnet": PointNetEncoder, "minknet": MinkNetBackbone}
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """What a policy is: encoder kind, map input or not, head kind, K lookaheads `spacing` m apart.
+
+    `in_channels` are the per-voxel features (mean x y z reflectance: 4); `map_channels` those of
+    the route image (roads, route: 2); `hidden` the fully connected widths of the head.
+    """
+
+    backbone: BackboneKind = "fastlidarnet"
+    map: bool = True
+    head: HeadKind = "hybrid"
+    k: int = 10
+    spacing: float = 1.0
+    in_channels: int = 4
+    map_channels: int = 2
+    hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone must be one of {tuple(BACKBONES)}, got {self.backbone!r}")
+        if self.head not in HEAD_KINDS:
+            raise ValueError(f"head must be one of {HEAD_KINDS}, got {self.head!r}")
+        if self.k < 1 or not self.spacing > 0 or self.in_channels < 1 or self.map_channels < 1:
+            raise ValueError(f"PolicyConfig needs k >= 1, spacing > 0 and positive channel counts: {self}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+
+    def to_dict(self) -> dict:
+        """Plain types only (JSON-ready)."""
+        out = asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicyConfig:
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown PolicyConfig keys: {sorted(unknown)}")
+        return cls(**data)
+
+
+class Policy(nn.Module):
+    """LiDAR scan (and route map) -> PolicyOutput (x [B, K], NIG [B, K] each or None)."""
+
+    def __init__(self, config: PolicyConfig = PolicyConfig()):
+        super().__init__()
+        self.config = config
+        self.encoder = BACKBONES[config.backbone](in_channels=config.in_channels)
+        self.map_encoder = MapEncoder(config.map_channels) if config.map else None
+        features = self.encoder.out_channels + (self.map_encoder.out_channels if self.map_encoder else 0)
+        self.head = ControlHead(features, config.k, config.head, config.hidden)
+
+    @property
+    def uses_map(self) -> bool:
+        """Whether forward takes a route map (the deployment runtime renders one only then)."""
+        return self.config.map
+
+    def forward(self, lidar: sparse.SparseTensor, route_map: torch.Tensor | None = None) -> PolicyOutput:
+        if not isinstance(lidar, sparse.SparseTensor):
+            raise ValueError(f"lidar must be a SparseTensor, got {type(lidar).__name__}")
+        if lidar.feats.shape[1] != self.config.in_channels:
+            raise ValueError(f"lidar has {lidar.feats.shape[1]} feature channels, the policy takes {self.config.in_channels}")
+        features = self.encoder(lidar)
+        if self.map_encoder is not None:
+            if route_map is None:
+                raise ValueError("this policy takes a route map: pass route_map [B, 2, H, W]")
+            if route_map.shape[0] != lidar.batch_size:
+                raise ValueError(f"{route_map.shape[0]} route maps for a batch of {lidar.batch_size} scans")
+            features = torch.cat([features, self.map_encoder(route_map)], 1)
+        elif route_map is not None:
+            raise ValueError("this policy is LiDAR-only (config.map=False) but was given a route map")
+        return self.head(features)
+
+
+class FastLiDARNet(Policy):
+    """The paper's network: the Fast-LiDARNet encoder and the control head (LiDAR-only by default)."""
+
+    def __init__(self, **options):
+        super().__init__(PolicyConfig(**{"map": False, **options, "backbone": "fastlidarnet"}))
+
+
+class PointNet(Policy):
+    """The paper's PointNet baseline with the same head (LiDAR-only by default)."""
+
+    def __init__(self, **options):
+        super().__init__(PolicyConfig(**{"map": False, **options, "backbone": "pointnet"}))
+
+
+class MinkNet(Policy):
+    """The MinkowskiNet-style encoder of the model-design ablation with the same head (LiDAR-only by default)."""
+
+    def __init__(self, **options):
+        super().__init__(PolicyConfig(**{"map": False, **options, "backbone": "minknet"}))
