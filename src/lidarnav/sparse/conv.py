@@ -17,6 +17,7 @@ sparse matmul that adds every product into its output row.
 from __future__ import annotations
 
 import math
+import threading
 from contextlib import contextmanager
 
 import torch
@@ -44,10 +45,37 @@ def _per_offset(device: torch.device) -> bool:
     return bool(mode) and device.type != "cpu"
 
 
+class _Workspace(threading.local):
+    """Reusable scratch buffers for the gathered rows and the pair products of one conv call.
+
+    Freshly allocated buffers of this size (tens of MB) cost more in first-touch page faults than
+    the gather or the GEMM that fills them; reusing them across calls and passes avoids that.
+    Thread-local, and never handed out of a conv call.
+    """
+
+    def __init__(self):
+        self.buffers: dict[tuple, torch.Tensor] = {}
+
+    def get(self, role: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
+        key = (role, like.device, like.dtype)
+        buf = self.buffers.get(key)
+        if buf is None or buf.numel() < rows * cols:
+            buf = like.new_empty(max(rows * cols, 1))
+            self.buffers[key] = buf
+        return buf[: rows * cols].view(rows, cols)
+
+
+_workspace = _Workspace()
+
+
+def _gather(src: torch.Tensor, index: torch.Tensor, role: str) -> torch.Tensor:
+    return torch.index_select(src, 0, index, out=_workspace.get(role, index.numel(), src.shape[1], src))
+
+
 def _bucket_gemm(rows: torch.Tensor, weight: torch.Tensor, plan: ExecPlan, transpose: bool) -> torch.Tensor:
     """Buffer [P, C] of every pair's product: rows of bucket g times weight[offset] (or its transpose)."""
     cols = weight.shape[1] if transpose else weight.shape[2]
-    buf = rows.new_empty(plan.rows, cols)
+    buf = _workspace.get("products", plan.rows, cols, rows)
     for offsets, start, g, m in plan.buckets:
         w = weight[offsets]
         stop = start + g * m
@@ -56,17 +84,15 @@ def _bucket_gemm(rows: torch.Tensor, weight: torch.Tensor, plan: ExecPlan, trans
     return buf
 
 
-def _scatter(buf: torch.Tensor, kmap: KernelMap, plan: ExecPlan, to_input: bool) -> torch.Tensor:
-    """Sum the buffer rows into their output rows (or input rows, for the input gradient).
+def _scatter_add(out: torch.Tensor, buf: torch.Tensor, kmap: KernelMap, plan: ExecPlan, to_input: bool) -> torch.Tensor:
+    """Add the buffer rows into their output rows of `out` (input rows, for the input gradient).
 
     One sparse matmul with a cached 0/1 CSR matrix: row-parallel and in a fixed order, so the
     bits do not depend on the thread count. The deterministic mode on CUDA adds offset by offset
     instead (each index_add_ hits a row at most once, so no two float atomics meet).
     """
-    n = plan.n_in if to_input else plan.n_out
     if not _per_offset(buf.device):
-        return torch.sparse.mm(plan.scatter(to_input, buf.dtype), buf)
-    out = buf.new_zeros(n, buf.shape[1])
+        return out.addmm_(plan.scatter(to_input, buf.dtype), buf)
     dst = kmap.in_idx if to_input else kmap.out_idx
     for (offsets, start, _, m), counts in zip(plan.buckets, plan.counts):
         for row, (i, count) in enumerate(zip(offsets.tolist(), counts)):
@@ -89,14 +115,20 @@ def _pair_products(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.bmm(a.transpose(1, 2), b).view(g, chunks, a.shape[2], b.shape[2]).sum(1)
 
 
+def _identity_or_zeros(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, n: int, transpose: bool) -> torch.Tensor:
+    """The identity offset's direct matmul (the start of the sum), or zeros without one."""
+    if kmap.identity is None:
+        return x.new_zeros(n, weight.shape[1] if transpose else weight.shape[2])
+    w = weight[kmap.identity]
+    return x @ (w.t() if transpose else w)
+
+
 def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    out = _identity_or_zeros(x, weight, kmap, kmap.n_out, transpose=False)
     plan = kmap.plan()
-    if plan is None:
-        out = x.new_zeros(kmap.n_out, weight.shape[2])
-    else:
-        out = _scatter(_bucket_gemm(x.index_select(0, plan.take_in), weight, plan, False), kmap, plan, False)
-    if kmap.identity is not None:
-        out = torch.addmm(out, x, weight[kmap.identity])
+    if plan is not None:
+        prods = _bucket_gemm(_gather(x, plan.take_in, "rows"), weight, plan, transpose=False)
+        _scatter_add(out, prods, kmap, plan, to_input=False)
     return out
 
 
@@ -104,20 +136,18 @@ def _conv_backward(x, weight, kmap, grad_out, need_x: bool, need_w: bool):
     plan = kmap.plan()
     grad_x = grad_w = None
     if plan is not None:
-        g_rows = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])]).index_select(0, plan.take_out)
+        padded = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])])
+        g_rows = _gather(padded, plan.take_out, "grad_rows")
     if need_x:
-        if plan is None:
-            grad_x = x.new_zeros(kmap.n_in, weight.shape[1])
-        else:
-            grad_x = _scatter(_bucket_gemm(g_rows, weight, plan, True), kmap, plan, True)
-        if kmap.identity is not None:
-            grad_x = torch.addmm(grad_x, grad_out, weight[kmap.identity].t())
+        grad_x = _identity_or_zeros(grad_out, weight, kmap, kmap.n_in, transpose=True)
+        if plan is not None:
+            _scatter_add(grad_x, _bucket_gemm(g_rows, weight, plan, transpose=True), kmap, plan, to_input=True)
     if need_w:
         grad_w = torch.zeros_like(weight)
         if kmap.identity is not None:
             grad_w[kmap.identity] = _pair_products(x[None], grad_out[None])[0]
         if plan is not None:
-            x_rows = x.index_select(0, plan.take_in)
+            x_rows = _gather(x, plan.take_in, "rows")
             for offsets, start, g, m in plan.buckets:
                 stop = start + g * m
                 grad_w[offsets] = _pair_products(x_rows[start:stop].view(g, m, -1), g_rows[start:stop].view(g, m, -1))

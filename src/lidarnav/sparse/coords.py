@@ -1,10 +1,11 @@
 """Exact integer keys for voxel coordinates, voxelization and downsampling.
 
-Coordinates (batch, x, y, z) are packed into one int64 by a mixed-radix code over the bounding
+Coordinates (batch, x, y, z) are packed into one integer by a mixed-radix code over the bounding
 box of the tensor, widened by a margin on each spatial side. The code is exact (no hash, no
 collisions) and order-preserving (lexicographic in batch, x, y, z), and shifting a site by a
 spatial offset that stays inside the margin shifts its key by a constant: the kernel-map search
-relies on all three properties.
+relies on all three properties. Keys are int32 when the box allows (sorting and searching them is
+about twice as fast) and int64 otherwise.
 """
 
 from __future__ import annotations
@@ -14,45 +15,64 @@ import torch
 # Spatial margin of the packed box: offsets up to +-MARGIN voxels (kernel radius x dilation)
 # stay exact. Kernel size 3 with dilation up to 8, or kernel size up to 17, fit.
 MARGIN = 8
-_MAX_KEYS = 2**62
+_INT32_KEYS = 2**31 - 1
+_INT64_KEYS = 2**62
 
 
 class CoordPacker:
-    """Packs int coordinates [N, 4] (batch, x, y, z) into exact, sortable int64 keys."""
+    """Packs int coordinates [N, 4] (batch, x, y, z) inside the box [lo, hi] into exact, sortable keys."""
 
-    def __init__(self, coords: torch.Tensor, margin: int = MARGIN):
-        if coords.shape[0] == 0:
-            lo = torch.zeros(4, dtype=torch.int64, device=coords.device)
-            hi = lo.clone()
-        else:
-            lo = coords.amin(0).to(torch.int64)
-            hi = coords.amax(0).to(torch.int64)
-        pad = torch.tensor([0, margin, margin, margin], dtype=torch.int64, device=coords.device)
-        lo, hi = lo - pad, hi + pad
-        radix = (hi - lo + 1).tolist()
-        total = radix[0] * radix[1] * radix[2] * radix[3]
-        if total >= _MAX_KEYS:
-            raise ValueError(
-                f"coordinate range {radix} too large to pack exactly into int64; "
-                "check the voxel size and the point coordinates"
-            )
+    def __init__(self, lo: list[int], hi: list[int], device: torch.device, margin: int = MARGIN):
+        self.bounds = (list(lo), list(hi))
         self.margin = margin
-        self.lo = lo
-        self.radix = radix
+        pad = [0, margin, margin, margin]
+        self.lo = [a - p for a, p in zip(lo, pad)]
+        self.radix = [b + p - a + 1 for a, b, p in zip(self.lo, hi, pad)]
+        total = self.radix[0] * self.radix[1] * self.radix[2] * self.radix[3]
+        if total >= _INT64_KEYS:
+            raise ValueError(
+                f"coordinate box {self.radix} too large to pack exactly; check the voxel size and the point coordinates"
+            )
+        self.dtype = torch.int32 if total <= _INT32_KEYS else torch.int64
+        self.device = device
         # place values of batch, x, y, z
-        self.place = [radix[1] * radix[2] * radix[3], radix[2] * radix[3], radix[3], 1]
-        self._place = torch.tensor(self.place, dtype=torch.int64, device=coords.device)
+        self.place = [self.radix[1] * self.radix[2] * self.radix[3], self.radix[2] * self.radix[3], self.radix[3], 1]
+
+    @classmethod
+    def of(cls, coords: torch.Tensor, margin: int = MARGIN) -> "CoordPacker":
+        """The packer of the bounding box of `coords` [N, 4]."""
+        if coords.shape[0] == 0:
+            return cls([0] * 4, [0] * 4, coords.device, margin)
+        lo, hi = torch.aminmax(coords, dim=0)
+        return cls(lo.tolist(), hi.tolist(), coords.device, margin)
+
+    def coarsened(self, factor: int) -> "CoordPacker":
+        """The packer of coords // factor (spatially), from the bounds alone."""
+        lo, hi = self.bounds
+        return CoordPacker(lo[:1] + [v // factor for v in lo[1:]], hi[:1] + [v // factor for v in hi[1:]],
+                           self.device, self.margin)
 
     def pack(self, coords: torch.Tensor) -> torch.Tensor:
-        return ((coords.to(torch.int64) - self.lo) * self._place).sum(1)
+        """Keys of coords [N, 4] (or [N, 3] spatial ones in batch item `bounds` lo[0])."""
+        cols = coords.to(self.dtype).unbind(1)
+        if len(cols) == 3:
+            cols = (None,) + cols
+        key = None
+        for col, lo, radix in zip(cols, self.lo, self.radix):
+            if col is None:
+                continue
+            key = col - lo if key is None else (key * radix).add_(col).sub_(lo)
+        return key
 
     def unpack(self, keys: torch.Tensor) -> torch.Tensor:
-        out = torch.empty(keys.shape[0], 4, dtype=torch.int64, device=keys.device)
+        out = torch.empty(keys.shape[0], 4, dtype=torch.int32, device=keys.device)
         rest = keys
-        for i, p in enumerate(self.place):
-            out[:, i] = torch.div(rest, p, rounding_mode="floor")
-            rest = rest - out[:, i] * p
-        return (out + self.lo).to(torch.int32)
+        for i in (3, 2, 1):
+            quotient = torch.div(rest, self.radix[i], rounding_mode="floor")
+            out[:, i] = rest - quotient * self.radix[i] + self.lo[i]
+            rest = quotient
+        out[:, 0] = rest + self.lo[0]
+        return out
 
     def delta(self, offset: tuple[int, int, int]) -> int:
         """Key difference of a spatial offset (dx, dy, dz); exact while |d| <= margin."""
@@ -61,21 +81,17 @@ class CoordPacker:
         return offset[0] * self.place[1] + offset[1] * self.place[2] + offset[2]
 
 
-def unique_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Unique rows of int coords [N, 4], sorted lexicographically, and the inverse index."""
-    packer = CoordPacker(coords, margin=0)
-    keys, inverse = torch.unique(packer.pack(coords), sorted=True, return_inverse=True)
-    return packer.unpack(keys), inverse
+def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
+    """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`.
 
-
-def downsample_coords(coords: torch.Tensor, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Sites of a stride-`factor` grid: unique (b, floor(x/f), floor(y/f), floor(z/f)) per batch item.
-
-    Returns the coarse coords (sorted) and, for every fine site, the row of its coarse site.
+    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N]): the
+    coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)).
     """
+    coarse_packer = packer.coarsened(factor)
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
-    return unique_coords(coarse)
+    keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
+    return coarse_packer, keys, coarse_packer.unpack(keys), inverse
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -83,7 +99,7 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
 
     Returns ``(coords, feats, inverse)``: coords int32 [M, 3] = unique floor(xyz / voxel_size) in
     lexicographic order, feats [M, C] the mean of each voxel's points, and inverse int64 [N] the
-    voxel row of every point. N = 0 gives M = 0.
+    voxel row of every point. N = 0 gives M = 0. Non-finite points raise ValueError.
     """
     if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] < 3:
         raise ValueError(f"points must be a tensor [N, C>=3], got {getattr(points, 'shape', type(points))}")
@@ -91,16 +107,22 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
         raise ValueError(f"points must be floating point, got {points.dtype}")
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    if not bool(torch.isfinite(points).all()):
-        raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
     n, c = points.shape
+    if n == 0:
+        empty = torch.zeros(0, dtype=torch.int64, device=points.device)
+        return torch.zeros(0, 3, dtype=torch.int32, device=points.device), points.new_zeros(0, c), empty
+    # a column sum is finite exactly when every entry is (barring float overflow, checked exactly)
+    if not bool(torch.isfinite(points.sum(0)).all()) and not bool(torch.isfinite(points).all()):
+        raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
     grid = torch.floor(points[:, :3] / voxel_size)
-    if n and float(grid.abs().max()) >= 2**30:
+    lo, hi = torch.aminmax(grid, dim=0)
+    lo, hi = lo.tolist(), hi.tolist()
+    if max(abs(v) for v in lo + hi) >= 2**30:
         raise ValueError("points too far from the origin for int32 voxel coordinates")
-    coords4 = torch.zeros(n, 4, dtype=torch.int64, device=points.device)
-    coords4[:, 1:] = grid.to(torch.int64)
-    coords, inverse = unique_coords(coords4)
+    packer = CoordPacker([0] + [int(v) for v in lo], [0] + [int(v) for v in hi], points.device, margin=0)
+    keys, inverse = torch.unique(packer.pack(grid), sorted=True, return_inverse=True)
+    coords = packer.unpack(keys)[:, 1:].contiguous()
     m = coords.shape[0]
-    counts = torch.bincount(inverse, minlength=m).clamp_(min=1).to(points.dtype)
-    feats = points.new_zeros(m, c).index_add_(0, inverse, points) / counts[:, None]
-    return coords[:, 1:].contiguous(), feats, inverse
+    counts = torch.bincount(inverse, minlength=m).to(points.dtype)
+    feats = points.new_zeros(m, c).index_add_(0, inverse, points).div_(counts[:, None])
+    return coords, feats, inverse

@@ -27,19 +27,7 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True) ->
 # Weight gradients reduce over all pairs of an offset. One long GEMM lets the BLAS split that
 # reduction across threads, which changes the bits with the thread count; buckets are padded to
 # whole chunks so the reduction runs over fixed-size chunks in a fixed order instead.
-CHUNK = 128
-
-
-def _scatter_matrix(dst: torch.Tensor, n_dst: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """CSR rows and columns of the 0/1 matrix [n_dst, P] that sums row r of a [P, C] buffer into
-    row dst[r] (dst < 0: padding, dropped). Within a row the columns keep their buffer order, so the
-    sum order is fixed."""
-    real = (dst >= 0).nonzero().squeeze(1)
-    order = torch.argsort(dst[real], stable=True)
-    cols = real[order]
-    crow = torch.zeros(n_dst + 1, dtype=torch.int64, device=dst.device)
-    crow[1:] = torch.cumsum(torch.bincount(dst[real], minlength=n_dst), 0)
-    return crow, cols
+CHUNK = 64
 
 
 @dataclass
@@ -47,18 +35,17 @@ class ExecPlan:
     """How a conv with this map runs: offsets (all but the identity) bucketed by pair count, each
     bucket's pairs laid out in one buffer of P rows, [G, M] per bucket (M a multiple of CHUNK).
 
-    Forward: gather input rows `take_in`, one bmm per bucket, then one sparse matmul `scatter_out`
-    adds every buffer row into its output row. The input gradient is the same with roles swapped.
-    Padding rows gather row 0 of the input (harmless: never scattered) and the zero row n_out of a
-    padded output gradient (so they add nothing to the weight gradient).
+    Forward: gather input rows `take_in`, one bmm per bucket, then one sparse matmul adds every
+    buffer row into its output row. The input gradient is the same with roles swapped. Padding
+    rows gather row 0 of the input (harmless: never scattered) and the zero row n_out of a padded
+    output gradient (so they add nothing to the weight gradient).
     """
 
     buckets: list[tuple[torch.Tensor, int, int, int]]  # (offsets [G], start row, G, M)
+    counts: list[list[int]]  # real pairs per offset of each bucket
     take_in: torch.Tensor  # [P] input rows
     take_out: torch.Tensor  # [P] output rows, padding -> n_out
-    counts: list[list[int]]  # real pairs per offset of each bucket
-    out_csr: tuple[torch.Tensor, torch.Tensor]
-    in_csr: tuple[torch.Tensor, torch.Tensor]
+    real: torch.Tensor  # buffer rows that hold a pair (not padding)
     n_in: int
     n_out: int
     _mats: dict = field(default_factory=dict, repr=False)
@@ -68,12 +55,20 @@ class ExecPlan:
         return self.take_in.numel()
 
     def scatter(self, to_input: bool, dtype: torch.dtype) -> torch.Tensor:
-        """The [n, P] CSR matrix summing buffer rows into output rows (or input rows)."""
+        """The [n, P] 0/1 CSR matrix that adds every buffer row into its output row (or input row).
+
+        Within a row the columns keep buffer order, so the sum order is fixed. Built on first use:
+        inference never needs the input-side one.
+        """
         key = (to_input, dtype)
         mat = self._mats.get(key)
         if mat is None:
-            crow, cols = self.in_csr if to_input else self.out_csr
             n = self.n_in if to_input else self.n_out
+            dst = (self.take_in if to_input else self.take_out).index_select(0, self.real)
+            order = torch.sort(dst.to(torch.int32), stable=True).indices
+            crow = torch.zeros(n + 1, dtype=torch.int64, device=dst.device)
+            torch.cumsum(torch.bincount(dst, minlength=n), 0, out=crow[1:])
+            cols = self.real.index_select(0, order)
             ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
             mat = torch.sparse_csr_tensor(crow, cols, ones, size=(n, self.rows), check_invariants=False)
             self._mats[key] = mat
@@ -114,7 +109,7 @@ class KernelMap:
             self._transposed._transposed = self
         return self._transposed
 
-    def plan(self, min_fill: float = 0.6) -> ExecPlan | None:
+    def plan(self, min_fill: float = 0.8) -> ExecPlan | None:
         """Bucketed execution plan (see ExecPlan), cached; None when no offset but the identity has pairs.
 
         An offset joins the current bucket while its count is at least `min_fill` of the bucket's
@@ -137,25 +132,27 @@ class KernelMap:
             else:
                 groups.append([i])
         dev = self.in_idx[order[0]].device
-        buckets, take_in, dst_in, dst_out = [], [], [], []
+        sizes = [-(-counts[g[0]] // CHUNK) * CHUNK for g in groups]
+        total = sum(len(g) * m for g, m in zip(groups, sizes))
+        take_in = torch.zeros(total, dtype=torch.int64, device=dev)
+        take_out = torch.full((total,), self.n_out, dtype=torch.int64, device=dev)
+        is_real = torch.zeros(total, dtype=torch.bool, device=dev)
+        buckets = []
         start = 0
-        for group in groups:
-            m = -(-counts[group[0]] // CHUNK) * CHUNK
-            for i in group:
-                pad = m - counts[i]
-                take_in.append(torch.cat([self.in_idx[i], self.in_idx[i].new_zeros(pad)]))
-                dst_in.append(torch.cat([self.in_idx[i], self.in_idx[i].new_full((pad,), -1)]))
-                dst_out.append(torch.cat([self.out_idx[i], self.out_idx[i].new_full((pad,), -1)]))
+        for group, m in zip(groups, sizes):
             buckets.append((torch.tensor(group, device=dev), start, len(group), m))
+            for row, i in enumerate(group):
+                first = start + row * m
+                take_in[first:first + counts[i]] = self.in_idx[i]
+                take_out[first:first + counts[i]] = self.out_idx[i]
+                is_real[first:first + counts[i]] = True
             start += len(group) * m
-        dst_in, dst_out = torch.cat(dst_in), torch.cat(dst_out)
         self._plan = ExecPlan(
             buckets=buckets,
-            take_in=torch.cat(take_in),
-            take_out=torch.where(dst_out >= 0, dst_out, torch.full_like(dst_out, self.n_out)),
             counts=[[counts[i] for i in group] for group in groups],
-            out_csr=_scatter_matrix(dst_out, self.n_out),
-            in_csr=_scatter_matrix(dst_in, self.n_in),
+            take_in=take_in,
+            take_out=take_out,
+            real=is_real.nonzero().squeeze(1),
             n_in=self.n_in,
             n_out=self.n_out,
         )
@@ -202,30 +199,29 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
         return (ax * k + ay) * k + az
 
     span = 2 * r * dilation + 1  # keys a column window can hold
-    window = torch.arange(span, device=dev)
-    none = torch.full((n,), -1, dtype=torch.int64, device=dev)
+    # int32 rows through the search (half the memory traffic); the map keeps int64
+    rows32 = torch.arange(n, dtype=torch.int32, device=dev)
+    none = torch.full((n,), -1, dtype=torch.int32, device=dev)
+    zs = [(iz, (iz - r) * dilation) for iz in range(2 * r + 1)]
     for ax, ay in itertools.product(range(k), repeat=2):
         ox, oy = (ax - r) * dilation, (ay - r) * dilation
         if (ox, oy) < (0, 0):
             continue  # mirrored from (-ox, -oy)
         base = keys + packer.delta((ox, oy, 0))
-        if (ox, oy) == (0, 0):
-            # own column: the sites above i are the rows after i
-            start = rows + 1
-        else:
-            start = torch.searchsorted(keys, base - r * dilation)
-        cand = (start[:, None] + window).clamp_(max=n - 1).t().contiguous()  # [span, n]
-        diff = keys[cand] - base  # [span, n]
-        for iz in range(2 * r + 1):
-            oz = (iz - r) * dilation
-            if (ox, oy) == (0, 0) and oz <= 0:
-                continue
-            # keys are unique and sorted, so at most one window slot holds base + oz
-            nbr = none
-            for m in range(span):
-                nbr = torch.where(diff[m] == oz, cand[m], nbr)
-            sel = (nbr >= 0).nonzero().squeeze(1)
-            nbr = nbr[sel]
+        own = (ox, oy) == (0, 0)
+        # own column: the sites above i are the rows after i
+        start = rows32 + 1 if own else torch.searchsorted(keys, base - r * dilation, out_int32=True)
+        wanted = [(iz, oz) for iz, oz in zs if oz > 0 or not own]
+        # keys are unique and sorted, so at most one window slot holds base + oz
+        found = {iz: none for iz, _ in wanted}
+        for m in range(span):
+            cand = (start + m).clamp_(max=n - 1)
+            diff = keys.index_select(0, cand) - base
+            for iz, oz in wanted:
+                found[iz] = torch.where(diff == oz, cand, found[iz])
+        for iz, _ in wanted:
+            sel = (found[iz] >= 0).nonzero().squeeze(1)
+            nbr = found[iz].index_select(0, sel).to(torch.int64)
             fwd = index(ax, ay, iz)
             back = index(k - 1 - ax, k - 1 - ay, k - 1 - iz)
             out_idx[fwd], in_idx[fwd] = sel, nbr

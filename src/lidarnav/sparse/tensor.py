@@ -6,7 +6,7 @@ from typing import Sequence
 
 import torch
 
-from .coords import CoordPacker, downsample_coords
+from .coords import CoordPacker, coarse_keys
 from .kmap import KernelMap, strided_map, submanifold_map
 
 
@@ -31,7 +31,7 @@ class MapCache:
         entry = self._store.get(("keys", stride))
         if entry is None:
             coords = self.coords(stride)
-            packer = CoordPacker(coords)
+            packer = CoordPacker.of(coords)
             keys = packer.pack(coords)
             order = None
             if keys.numel() > 1 and not bool((keys[1:] > keys[:-1]).all()):
@@ -62,10 +62,12 @@ class MapCache:
         entry = self._store.get(key)
         if entry is None:
             fine = self.coords(stride)
-            coarse, inverse = downsample_coords(fine, factor)
+            packer, _, _ = self._keys(stride)
+            coarse_packer, keys, coarse, inverse = coarse_keys(fine, packer, factor)
+            self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
             self.set_coords(stride * factor, coarse)
-            packer, coarse_keys, _ = self._keys(stride * factor)
-            entry = (coarse, strided_map(fine, coarse_keys, packer, inverse, kernel_size, factor))
+            packer, keys, _ = self._keys(stride * factor)
+            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, inverse, kernel_size, factor))
             self._store[key] = entry
         return entry
 
