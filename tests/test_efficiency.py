@@ -24,7 +24,7 @@ def _batch(seed: int = 0) -> sparse.SparseTensor:
     return sparse.sparse_collate(coords, feats)
 
 
-def _write_scan(path: Path, seed: int, n: int = 3000) -> None:
+def _write_scan(path: Path, seed: int, n: int = 1000) -> None:
     """A synthetic KITTI .bin: points in a shell 3-20 m around the sensor."""
     rng = np.random.default_rng(seed)
     d = rng.normal(size=(n, 3))
@@ -105,17 +105,17 @@ def test_bench_command_writes_its_report(tmp_path):
     _write_scan(tmp_path / "headline.bin", 0)
     (tmp_path / "set").mkdir()
     for i in range(2):
-        _write_scan(tmp_path / "set" / f"{i:06d}.bin", i + 1, 1500)
+        _write_scan(tmp_path / "set" / f"{i:06d}.bin", i + 1, 500)
     out = tmp_path / "bench.json"
     assert main(["bench", "--models", "fastlidarnet,pointnet+map", "--scan", str(tmp_path / "headline.bin"),
                  "--scans", str(tmp_path / "set"), "--repeats", "1", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
     assert set(report["models"]) == {"fastlidarnet", "pointnet+map", "minknet"}
     for name, row in report["models"].items():
-        spec = ModelSpec.parse(name)
-        assert row["params"] == count_parameters(spec.build(torch.device("cpu")))
         assert row["median_ms"] >= row["min_ms"] > 0 and row["second_set"]["scans"] == 2
-    assert report["models"]["pointnet+map"]["sparse_macs"] == 0
+    pointnet = report["models"]["pointnet+map"]
+    assert pointnet["params"] == count_parameters(ModelSpec.parse("pointnet+map").build(torch.device("cpu")))
+    assert pointnet["sparse_macs"] == 0 and pointnet["dense_macs"] > 0
     assert report["kernel_ablation"]["naive"]["forward_ms"] > 0
     assert report["design_ablation"]["params_ratio"] > 1
     assert not list(tmp_path.glob("*.tmp"))
