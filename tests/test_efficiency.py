@@ -9,7 +9,7 @@ from lidarnav import sparse
 from lidarnav.cli import main
 from lidarnav.data.drive import read_scan
 from lidarnav.eval.efficiency import (
-    ModelSpec, count_macs, count_parameters, naive_engine, naive_strided_pairs, naive_submanifold_pairs, to_input,
+    ModelSpec, NaiveConv, count_macs, count_parameters, naive_engine, naive_strided_pairs, naive_submanifold_pairs, to_input,
 )
 from lidarnav.models import FastLiDARNet, MapEncoder, PointNet, Policy, PolicyConfig
 
@@ -33,14 +33,17 @@ def _write_scan(path: Path, seed: int, n: int = 1000) -> None:
     pts.astype(np.float32).tofile(path)
 
 
-@pytest.mark.parametrize("backbone", ["fastlidarnet", "minknet"])
-def test_naive_engine_computes_what_our_engine_computes(backbone):
+@pytest.mark.parametrize("backbone, maps", [("fastlidarnet", 4 + 4), ("minknet", 5 + 4)])
+def test_naive_engine_computes_what_our_engine_computes(backbone, maps):
     torch.manual_seed(0)
     ours = Policy(PolicyConfig(backbone=backbone, map=False, k=3)).train()
     naive = naive_engine(ours)
     x = _batch()
     a, b = ours(x), naive(x)
     torch.testing.assert_close(a.x, b.x, rtol=1e-4, atol=1e-5)
+    # one map per level and kind, shared by the convs of the pass: submanifold levels + downsamplings
+    store = next(m for m in naive.modules() if isinstance(m, NaiveConv))._maps
+    assert [len(v) for v in store.values()] == [maps]
     (a.x.sum() + a.nig.gamma.sum()).backward()
     (b.x.sum() + b.nig.gamma.sum()).backward()
     for (name, p), q in zip(ours.named_parameters(), naive.parameters()):

@@ -126,14 +126,15 @@ def naive_strided_pairs(coords: torch.Tensor, kernel_size: int, stride: int) -> 
 class NaiveConv(nn.Module):
     """A SubMConv3d or SparseConv3d run by the naive engine, sharing the original's weights.
 
-    Maps are cached per input pass (keyed by the input's MapCache, like our engine), so the convs
-    of one level share one map and a rerun on the same tensor reuses them.
+    Maps live in `store`, shared by all naive convs of a model and keyed by the input's MapCache
+    (as our engine caches them), so the convs of one level share one map per pass and a rerun on
+    the same tensor reuses them.
     """
 
-    def __init__(self, conv: sparse.SubMConv3d | sparse.SparseConv3d):
+    def __init__(self, conv: sparse.SubMConv3d | sparse.SparseConv3d, store: weakref.WeakKeyDictionary):
         super().__init__()
         self.conv = conv
-        self._maps: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._maps = store
 
     def _cached(self, x: sparse.SparseTensor, build: Callable):
         key = (type(self.conv).__name__, x.stride, self.conv.kernel_size,
@@ -170,9 +171,10 @@ def naive_engine(model: nn.Module) -> nn.Module:
     convs = [(name, m) for name, m in model.named_modules() if isinstance(m, (sparse.SubMConv3d, sparse.SparseConv3d))]
     if any(isinstance(m, sparse.SparseInverseConv3d) for m in model.modules()):
         raise ValueError("the naive engine has no inverse conv")
+    store: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
     for name, conv in convs:
         parent_name, _, attr = name.rpartition(".")
-        setattr(model.get_submodule(parent_name) if parent_name else model, attr, NaiveConv(conv))
+        setattr(model.get_submodule(parent_name) if parent_name else model, attr, NaiveConv(conv, store))
     return model
 
 
