@@ -1,0 +1,15 @@
+"""From drive logs to training samples: drive layout, readers, labels, points, route maps, cache.
+
+`SampleCache` and `collate` are re-exported lazily, so importing a reader does not pull in torch's
+data machinery.
+"""
+
+_LAZY = {"SampleCache": "lidarnav.data.dataset", "collate": "lidarnav.data.dataset", "Drive": "lidarnav.data.drive"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'lidarnav.data' has no attribute {name!r}")

@@ -1,0 +1,56 @@
+"""voxelize, sparse_collate, pooling and point-wise layers against numpy / hand computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lidarnav.sparse import BatchNorm, ReLU, SparseTensor, global_avg_pool, global_max_pool, sparse_collate, voxelize
+
+
+def test_voxelize_matches_numpy():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-7.3, 5.1, size=(5000, 4)).astype(np.float32)
+    coords, feats, inverse = voxelize(torch.from_numpy(pts), 0.5)
+    grid = np.floor(pts[:, :3] / np.float32(0.5)).astype(np.int64)
+    uniq, inv = np.unique(grid, axis=0, return_inverse=True)
+    np.testing.assert_array_equal(coords.numpy(), uniq)
+    np.testing.assert_array_equal(inverse.numpy(), inv.ravel())
+    means = np.stack([pts[inv.ravel() == i].mean(0) for i in range(len(uniq))])
+    np.testing.assert_allclose(feats.numpy(), means, rtol=1e-5, atol=1e-5)
+    assert coords.dtype == torch.int32
+
+
+def test_voxelize_empty_and_bad_input():
+    coords, feats, inverse = voxelize(torch.zeros(0, 4), 0.2)
+    assert coords.shape == (0, 3) and feats.shape == (0, 4) and inverse.shape == (0,)
+    with pytest.raises(ValueError, match="NaN"):
+        voxelize(torch.tensor([[0.0, float("nan"), 1.0, 0.0]]), 0.2)
+    with pytest.raises(ValueError, match="N, C>=3"):
+        voxelize(torch.zeros(5, 2), 0.2)
+    with pytest.raises(ValueError, match="positive"):
+        voxelize(torch.zeros(5, 3), 0.0)
+
+
+def test_collate_and_pooling_with_an_empty_item():
+    a = torch.tensor([[0, 0, 0], [1, 0, 0]], dtype=torch.int32)
+    empty = torch.zeros(0, 3, dtype=torch.int32)
+    fa = torch.tensor([[1.0, -2.0], [3.0, 4.0]])
+    x = sparse_collate([a, empty, a], [fa, torch.zeros(0, 2), 2 * fa])
+    assert x.batch_size == 3 and x.coords[:, 0].tolist() == [0, 0, 2, 2]
+    torch.testing.assert_close(global_avg_pool(x), torch.tensor([[2.0, 1.0], [0.0, 0.0], [4.0, 2.0]]))
+    torch.testing.assert_close(global_max_pool(x), torch.tensor([[3.0, 4.0], [0.0, 0.0], [6.0, 8.0]]))
+
+
+def test_pointwise_layers_and_empty_tensor():
+    coords = torch.zeros(6, 4, dtype=torch.int32)
+    coords[:, 1] = torch.arange(6)
+    x = SparseTensor(torch.randn(6, 3), coords)
+    torch.testing.assert_close(ReLU()(x).feats, torch.relu(x.feats))
+    bn = BatchNorm(3).eval()
+    torch.testing.assert_close(bn(x).feats, torch.nn.functional.batch_norm(
+        x.feats, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps))
+    empty = SparseTensor(torch.zeros(0, 3), torch.zeros(0, 4, dtype=torch.int32))
+    assert BatchNorm(3).train()(empty).feats.shape == (0, 3)
+    assert global_max_pool(empty).tolist() == [[0.0, 0.0, 0.0]]
