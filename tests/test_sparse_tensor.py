@@ -54,3 +54,16 @@ def test_pointwise_layers_and_empty_tensor():
     empty = SparseTensor(torch.zeros(0, 3), torch.zeros(0, 4, dtype=torch.int32))
     assert BatchNorm(3).train()(empty).feats.shape == (0, 3)
     assert global_max_pool(empty).tolist() == [[0.0, 0.0, 0.0]]
+
+
+def test_batchnorm_eval_matches_torch():
+    bn = BatchNorm(5)
+    bn.running_mean.uniform_(-1, 1)
+    bn.running_var.uniform_(0.5, 2)
+    bn.weight.data.uniform_(0.5, 1.5)
+    bn.bias.data.uniform_(-1, 1)
+    bn.eval()
+    coords = torch.zeros(7, 4, dtype=torch.int32)
+    coords[:, 1] = torch.arange(7)
+    feats = torch.randn(7, 5)
+    torch.testing.assert_close(bn(SparseTensor(feats, coords)).feats, torch.nn.BatchNorm1d.forward(bn, feats))

@@ -18,13 +18,17 @@ COMMANDS = [
     ("lidarnav.eval.commands", "add_drive"),
     ("lidarnav.eval.commands", "add_report"),
     ("lidarnav.eval.commands", "add_demo"),
+    ("lidarnav.train.trainer", "add_train"),
 ]
 
 
 def build_parser() -> argparse.ArgumentParser:
     from lidarnav import __version__
 
-    parser = argparse.ArgumentParser(prog="lidarnav", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="lidarnav",
+        description="LiDAR-based end-to-end navigation: simulate, prepare, train, drive and measure.",
+    )
     parser.add_argument("--version", action="version", version=f"lidarnav {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for module, name in COMMANDS:

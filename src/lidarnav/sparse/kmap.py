@@ -133,26 +133,24 @@ class KernelMap:
                 groups.append([i])
         dev = self.in_idx[order[0]].device
         sizes = [-(-counts[g[0]] // CHUNK) * CHUNK for g in groups]
-        total = sum(len(g) * m for g, m in zip(groups, sizes))
-        take_in = torch.zeros(total, dtype=torch.int64, device=dev)
-        take_out = torch.full((total,), self.n_out, dtype=torch.int64, device=dev)
-        is_real = torch.zeros(total, dtype=torch.bool, device=dev)
-        buckets = []
+        widest = max(sizes)
+        pad_in = torch.zeros(widest, dtype=torch.int64, device=dev)
+        pad_out = torch.full((widest,), self.n_out, dtype=torch.int64, device=dev)
+        take_in, take_out, buckets = [], [], []
         start = 0
         for group, m in zip(groups, sizes):
             buckets.append((torch.tensor(group, device=dev), start, len(group), m))
-            for row, i in enumerate(group):
-                first = start + row * m
-                take_in[first:first + counts[i]] = self.in_idx[i]
-                take_out[first:first + counts[i]] = self.out_idx[i]
-                is_real[first:first + counts[i]] = True
+            for i in group:
+                take_in += [self.in_idx[i], pad_in[: m - counts[i]]]
+                take_out += [self.out_idx[i], pad_out[: m - counts[i]]]
             start += len(group) * m
+        take_out = torch.cat(take_out)
         self._plan = ExecPlan(
             buckets=buckets,
             counts=[[counts[i] for i in group] for group in groups],
-            take_in=take_in,
+            take_in=torch.cat(take_in),
             take_out=take_out,
-            real=is_real.nonzero().squeeze(1),
+            real=(take_out < self.n_out).nonzero().squeeze(1),
             n_in=self.n_in,
             n_out=self.n_out,
         )

@@ -9,12 +9,24 @@ from .tensor import SparseTensor
 
 
 class BatchNorm(nn.BatchNorm1d):
-    """BatchNorm over the features of all sites. An empty tensor (a LiDAR blackout) passes unchanged."""
+    """BatchNorm over the features of all sites. An empty tensor (a LiDAR blackout) passes unchanged.
+
+    In eval mode with running statistics it is one fused multiply-add over the rows: the generic
+    batch_norm kernel walks an [N, C] input channel by channel and costs several times more.
+    """
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         if len(x) == 0:
             return x
-        return x.replace(super().forward(x.feats))
+        if self.training or not self.track_running_stats or self.running_mean is None:
+            return x.replace(super().forward(x.feats))
+        scale = torch.rsqrt(self.running_var + self.eps)
+        if self.weight is not None:
+            scale = scale * self.weight
+        shift = -self.running_mean * scale
+        if self.bias is not None:
+            shift = shift + self.bias
+        return x.replace(torch.addcmul(shift, x.feats, scale))
 
 
 class ReLU(nn.ReLU):
