@@ -200,6 +200,7 @@ def test_bit_identical_at_one_and_two_threads():
         (torch.zeros(2, 2), torch.zeros(3, 4, dtype=torch.int32), "rows"),
         (torch.zeros(3), torch.zeros(3, 4, dtype=torch.int32), r"\[N, C\]"),
         (torch.zeros(1, 2), -torch.ones(1, 4, dtype=torch.int32), "batch"),
+        (torch.zeros(1, 2, device="meta"), torch.zeros(1, 4, dtype=torch.int32), "meta"),
     ],
 )
 def test_bad_input_raises(feats, coords, match):
