@@ -1,0 +1,1 @@
+"""lidarnav.train: presets, the trainer (`lidarnav train`) and data-parallel training."""

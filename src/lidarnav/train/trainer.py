@@ -1,0 +1,389 @@
+"""Training: sample caches in, a validated policy checkpoint out (`lidarnav train`).
+
+    lidarnav train --config cpu --data TRAIN_CACHE... --val VAL_CACHE... --out RUN [--set lr=1e-3 ...]
+
+Each epoch draws a new order (DistributedSampler seeded by (seed, epoch)) and new augmentations
+(SampleCache seeded by (seed, epoch, index)); afterwards the policy is validated on held-out
+drives: MAE per lookahead, loss, NIG NLL, and how well the variance flags corrupted scans (AUROC
+of the mean epistemic variance on a corrupted copy of every validation frame against the clean
+frames, per failure kind and over all). RUN holds:
+
+    last.pt        the whole state (weights, optimizer, epoch, history), rewritten each epoch;
+                   a rerun with the same --out resumes from it and ends with the same weights
+                   as a run never stopped
+    best.pt        the policy of the epoch with the lowest validation MAE (what deployment loads)
+    history.json   the validation figures of every epoch;  config.json  the run's settings
+    tb/            TensorBoard logs (train loss, lr, scans/s; validation figures)
+
+All files are written atomically. Both checkpoints read back with `lidarnav.models.checkpoint`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler, Subset
+from tqdm import tqdm
+
+from lidarnav.data.augment import AugmentConfig
+from lidarnav.data.dataset import PrepareConfig, SampleCache, collate
+from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
+from lidarnav.data.points import prepare_points
+from lidarnav.models.checkpoint import policy_record, read_checkpoint, save_checkpoint
+from lidarnav.models.evidential import epistemic_var, hybrid_loss, nig_nll
+from lidarnav.models.heads import PolicyOutput
+from lidarnav.models.policy import Policy, PolicyConfig
+from lidarnav.train import distributed
+from lidarnav.train.config import PRESETS, TrainConfig, load_config, preset_notes
+
+RESUME_FILE = "last.pt"
+BEST_FILE = "best.pt"
+HISTORY_FILE = "history.json"
+CONFIG_FILE = "config.json"
+# settings that do not change what is computed: a resumed run may change them
+_MACHINERY = {"workers", "threads", "log_every"}
+
+
+# ---------------------------------------------------------------------------- pieces
+
+
+def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augment: AugmentConfig | None,
+                 limit: int = 0) -> tuple[Dataset, list[SampleCache], PrepareConfig]:
+    """The samples of caches `paths` (training's maneuvers only), `limit` > 0 of them evenly spaced.
+
+    All caches must have been prepared alike, at the config's voxel size.
+    """
+    if not paths:
+        raise ValueError("no sample caches given")
+    # one seed stream per cache, so that equal indices of two caches draw different augmentations
+    caches = [SampleCache(p, augment=augment, seed=config.seed * 1000 + j, maneuvers=config.train_maneuvers)
+              for j, p in enumerate(paths)]
+    prepare = caches[0].config
+    for cache in caches[1:]:
+        if cache.config != prepare:
+            raise ValueError(f"{cache.root} was prepared with other settings than {caches[0].root}")
+    if not math.isclose(prepare.voxel_size, config.voxel_size):
+        raise ValueError(f"the caches hold {prepare.voxel_size} m voxels but the config asks for {config.voxel_size} m: "
+                         f"prepare with --voxel-size {config.voxel_size} or --set voxel_size={prepare.voxel_size}")
+    data: Dataset = caches[0] if len(caches) == 1 else ConcatDataset(caches)
+    if len(data) == 0:
+        raise ValueError(f"no samples of maneuvers {config.train_maneuvers} in {[str(p) for p in paths]}")
+    if 0 < limit < len(data):
+        data = Subset(data, np.unique(np.linspace(0, len(data) - 1, limit).round().astype(np.int64)).tolist())
+    return data, caches, prepare
+
+
+class CorruptedScans(Dataset):
+    """Each sample of `base` with its scan corrupted by failure kinds[i % len(kinds)].
+
+    The cached voxels (mean point x y z reflectance) stand in for the points; the corrupted
+    scan is prepared as the runtime prepares one (range filter, voxels). Draws are seeded by
+    (seed, i), so every validation sees the same corrupted set.
+    """
+
+    def __init__(self, base: Dataset, kinds: Sequence[str], prepare: PrepareConfig, seed: int = 0,
+                 faults: ScanFaultConfig = ScanFaultConfig()) -> None:
+        if not kinds:
+            raise ValueError("no failure kinds to inject")
+        self.base, self.kinds, self.prepare, self.seed, self.faults = base, tuple(kinds), prepare, seed, faults
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def kind(self, i: int) -> str:
+        return self.kinds[i % len(self.kinds)]
+
+    def __getitem__(self, i: int) -> dict:
+        sample = dict(self.base[i])
+        scan = corrupt_scan(sample["feats"].numpy(), self.kind(i), np.random.default_rng([self.seed, i]), self.faults)
+        sample["coords"], sample["feats"] = prepare_points(scan, self.prepare.voxel_size, self.prepare.min_range)
+        return sample
+
+
+def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Area under the ROC curve of scores: P(positive > negative) + P(tie) / 2 (Mann-Whitney U)."""
+    positive, negative = np.asarray(positive, np.float64).ravel(), np.asarray(negative, np.float64).ravel()
+    if len(positive) == 0 or len(negative) == 0:
+        raise ValueError("AUROC needs at least one positive and one negative score")
+    if not (np.isfinite(positive).all() and np.isfinite(negative).all()):
+        raise ValueError("AUROC scores must be finite")
+    _, inverse, counts = np.unique(np.concatenate([positive, negative]), return_inverse=True, return_counts=True)
+    mid_rank = np.cumsum(counts) - (counts - 1) / 2.0  # 1-based average rank of each distinct score
+    u = mid_rank[inverse[: len(positive)]].sum() - len(positive) * (len(positive) + 1) / 2.0
+    return float(u / (len(positive) * len(negative)))
+
+
+def policy_loss(out: PolicyOutput, y: torch.Tensor, config: TrainConfig) -> torch.Tensor:
+    """The paper's hybrid loss, or for a deterministic head its L1 term alone (same per-frame weight)."""
+    if out.nig is not None:
+        return hybrid_loss(out.x, out.nig, y, l1_weight=config.l1_weight, nll_weight=config.nll_weight,
+                           reg_weight=config.reg_weight, sigma=config.sigma)
+    if out.x.shape != y.shape:
+        raise ValueError(f"predictions {tuple(out.x.shape)} and labels {tuple(y.shape)} differ in shape")
+    weight = 1.0 + torch.exp(-y ** 2 / (2.0 * config.sigma ** 2))
+    return (config.l1_weight * (out.x - y).abs() * weight).sum(1).mean()
+
+
+def run_policy(model: torch.nn.Module, batch: dict, uses_map: bool, device: torch.device) -> PolicyOutput:
+    """The model's output on a collated batch (the route map passed only to map policies)."""
+    route_map = batch["map"].to(device) if uses_map else None
+    if uses_map and route_map is None:
+        raise ValueError("the policy takes route maps but the samples have none (drives without map.osm/route.json)")
+    return model(batch["lidar"].to(device), route_map)
+
+
+def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
+    """The policy a run trains: the config's kind, K and spacing of the cache's labels."""
+    return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
+                        spacing=prepare.labels.spacing, hidden=config.hidden)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    os.replace(tmp, path)
+
+
+# ---------------------------------------------------------------------------- the trainer
+
+
+class Trainer:
+    """One training run into folder `out` (see the module docstring); resumes from out/last.pt."""
+
+    def __init__(self, config: TrainConfig, data: Sequence[str | os.PathLike], val: Sequence[str | os.PathLike],
+                 out: str | os.PathLike, ctx: distributed.DistContext = distributed.DistContext(),
+                 progress: bool = True) -> None:
+        if config.batch_size % ctx.world_size:
+            raise ValueError(f"batch_size {config.batch_size} must divide among {ctx.world_size} processes")
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.config, self.out, self.ctx, self.progress = config, Path(out), ctx, progress
+        augment = None
+        if config.augment:
+            augment = AugmentConfig() if config.rotation_aug else AugmentConfig(max_yaw=0.0)
+        self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples)
+        self.val_set, self.val_caches, val_prepare = open_samples(val, config, None, config.val_max_samples)
+        if val_prepare != self.prepare:
+            raise ValueError("the validation caches were prepared with other settings than the training caches")
+        torch.manual_seed(config.seed)
+        self.policy = Policy(policy_config(config, self.prepare))
+        self.model = distributed.wrap(self.policy, ctx)
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas,
+                                          weight_decay=config.weight_decay)
+        self.sampler = DistributedSampler(self.train_set, num_replicas=ctx.world_size, rank=ctx.rank,
+                                          shuffle=True, seed=config.seed)
+        self.loader = DataLoader(self.train_set, batch_size=config.batch_size // ctx.world_size, sampler=self.sampler,
+                                 collate_fn=collate, num_workers=config.workers)
+        self.total_steps = config.epochs * len(self.loader)
+        self.epoch = self.step = 0
+        self.history: list[dict] = []
+        self.best_mae = math.inf
+        self._resume()
+
+    # -- state
+
+    def _record(self, **extra) -> dict:
+        return policy_record(self.policy, self.prepare.to_json(), self.config.to_dict(), **extra)
+
+    def save(self) -> None:
+        """Write the resume file (rank 0)."""
+        save_checkpoint(self._record(epoch=self.epoch, step=self.step, optimizer=self.optimizer.state_dict(),
+                                     history=self.history, best_mae=self.best_mae, rng=torch.get_rng_state()),
+                        self.out / RESUME_FILE)
+
+    def _resume(self) -> None:
+        path = self.out / RESUME_FILE
+        if not path.exists():
+            return
+        record = read_checkpoint(path)
+        stored = {k: v for k, v in (record.get("train_config") or {}).items() if k not in _MACHINERY}
+        wanted = {k: v for k, v in self.config.to_dict().items() if k not in _MACHINERY}
+        if stored != wanted or record.get("prepare_config") != self.prepare.to_json():
+            raise ValueError(f"{self.out} holds a run with other settings or data; use a new --out to start afresh")
+        self.policy.load_state_dict(record["state_dict"])
+        self.optimizer.load_state_dict(record["optimizer"])
+        self.epoch, self.step = int(record["epoch"]), int(record["step"])
+        self.history, self.best_mae = list(record["history"]), float(record["best_mae"])
+        torch.set_rng_state(record["rng"])
+
+    def lr_at(self, step: int) -> float:
+        """Cosine decay from config.lr at step 0 to 0 after the last step."""
+        return self.config.lr * 0.5 * (1.0 + math.cos(math.pi * step / self.total_steps))
+
+    # -- loops
+
+    def train_epoch(self, writer=None) -> float:
+        """One pass over the training samples; the mean training loss of this process."""
+        cfg, ctx = self.config, self.ctx
+        self.model.train()
+        self.sampler.set_epoch(self.epoch)
+        for cache in self.train_caches:
+            cache.set_epoch(self.epoch)
+        bar = tqdm(self.loader, desc=f"epoch {self.epoch + 1}/{cfg.epochs}", unit="batch",
+                   disable=not (self.progress and ctx.is_main), dynamic_ncols=True)
+        total, count, tick = 0.0, 0, time.perf_counter()
+        for batch in bar:
+            lr = self.lr_at(self.step)
+            for group in self.optimizer.param_groups:
+                group["lr"] = lr
+            loss = policy_loss(run_policy(self.model, batch, cfg.map, ctx.device), batch["y"].to(ctx.device), cfg)
+            if not torch.isfinite(loss):
+                raise FloatingPointError(f"training loss is {loss.item()} at step {self.step}")
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+            self.optimizer.step()
+            self.step += 1
+            now = time.perf_counter()
+            rate = len(batch["y"]) * ctx.world_size / max(now - tick, 1e-9)  # scans/s, loading included
+            tick = now
+            total, count = total + loss.item(), count + 1
+            bar.set_postfix(loss=f"{loss.item():.4g}", scans_s=f"{rate:.1f}", lr=f"{lr:.2g}")
+            if writer is not None and self.step % cfg.log_every == 0:
+                writer.add_scalar("train/loss", loss.item(), self.step)
+                writer.add_scalar("train/lr", lr, self.step)
+                writer.add_scalar("train/scans_per_s", rate, self.step)
+        return total / max(count, 1)
+
+    @torch.no_grad()
+    def _predict(self, dataset: Dataset) -> dict[str, np.ndarray]:
+        loader = DataLoader(dataset, batch_size=self.config.val_batch_size, shuffle=False, collate_fn=collate,
+                            num_workers=self.config.workers)
+        parts: dict[str, list] = {"x": [], "y": [], "loss": [], "var": [], "nll": []}
+        for batch in loader:
+            out = run_policy(self.policy, batch, self.config.map, self.ctx.device)
+            y = batch["y"].to(self.ctx.device)
+            parts["x"].append(out.x.cpu())
+            parts["y"].append(y.cpu())
+            parts["loss"].append(policy_loss(out, y, self.config).cpu() * len(y))
+            if out.nig is not None:
+                parts["var"].append(epistemic_var(*out.nig[1:]).cpu())
+                parts["nll"].append(nig_nll(y, *out.nig).cpu())
+        return {k: torch.cat(v).numpy() if k != "loss" else np.array([float(t) for t in v]) for k, v in parts.items() if v}
+
+    def validate(self) -> dict:
+        """Validation figures on the held-out drives (see the module docstring)."""
+        self.policy.eval()
+        try:
+            clean = self._predict(self.val_set)
+            abs_err = np.abs(clean["x"] - clean["y"])
+            result = {"val_mae": abs_err.mean(0).tolist(), "val_mae_mean": float(abs_err.mean()),
+                      "val_loss": float(clean["loss"].sum() / len(clean["y"])), "val_frames": len(clean["y"])}
+            if "var" in clean:
+                result["val_nll"] = float(clean["nll"].mean())
+                corrupted_set = CorruptedScans(self.val_set, self.config.val_faults, self.prepare, self.config.seed)
+                corrupted = self._predict(corrupted_set)
+                score_clean, score_bad = clean["var"].mean(1), corrupted["var"].mean(1)
+                result["val_var_clean_median"] = float(np.median(score_clean))
+                result["val_var_corrupted_median"] = float(np.median(score_bad))
+                result["val_auroc"] = auroc(score_bad, score_clean)
+                kinds = np.array([corrupted_set.kind(i) for i in range(len(corrupted_set))])
+                for kind in self.config.val_faults:
+                    if (kinds == kind).any():
+                        result[f"val_auroc_{kind}"] = auroc(score_bad[kinds == kind], score_clean)
+                result["val_mae_corrupted"] = float(np.abs(corrupted["x"] - corrupted["y"]).mean())
+            return result
+        finally:
+            self.policy.train()
+
+    def fit(self, max_epochs: int | None = None) -> list[dict]:
+        """Train until config.epochs, validating and checkpointing after every epoch; the history.
+
+        `max_epochs` stops this call after that many epochs (a job in time slices); the next
+        Trainer on the same folder carries on.
+        """
+        cfg, ctx = self.config, self.ctx
+        stop = cfg.epochs if max_epochs is None else min(cfg.epochs, self.epoch + max_epochs)
+        writer = None
+        if ctx.is_main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.out.mkdir(parents=True, exist_ok=True)
+            writer = SummaryWriter(str(self.out / "tb"), purge_step=self.step or None)
+        try:
+            while self.epoch < stop:
+                start = time.perf_counter()
+                train_loss = self.train_epoch(writer)
+                train_s = time.perf_counter() - start
+                self.epoch += 1
+                if ctx.is_main:
+                    metrics = {"epoch": self.epoch, "step": self.step, "train_loss": train_loss,
+                               "train_scans_per_s": len(self.sampler) * ctx.world_size / train_s, **self.validate()}
+                    self.history.append(metrics)
+                    for key, value in metrics.items():
+                        if isinstance(value, float) and key.startswith("val_"):
+                            writer.add_scalar(key.replace("val_", "val/", 1), value, self.step)
+                    if metrics["val_mae_mean"] < self.best_mae:
+                        self.best_mae = metrics["val_mae_mean"]
+                        save_checkpoint(self._record(epoch=self.epoch, metrics=metrics), self.out / BEST_FILE)
+                    self.save()
+                    _write_json(self.out / HISTORY_FILE, self.history)
+                    shown = {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)}
+                    tqdm.write(f"epoch {self.epoch}: {shown}")
+                if ctx.world_size > 1:
+                    torch.distributed.barrier()
+        finally:
+            if writer is not None:
+                writer.close()
+        return self.history
+
+
+# ---------------------------------------------------------------------------- command line
+
+
+def _train_command(args: argparse.Namespace) -> int:
+    config = load_config(args.config).with_overrides(args.overrides)
+    if args.print_config:
+        print(json.dumps(config.to_dict(), indent=1))
+        return 0
+    if not (args.data and args.val and args.out):
+        raise SystemExit("lidarnav train: --data, --val and --out are required")
+    ctx = distributed.init_from_env(args.device)
+    try:
+        out = Path(args.out)
+        if ctx.is_main:
+            out.mkdir(parents=True, exist_ok=True)
+            notes = preset_notes(args.config) if args.config in PRESETS else {}
+            _write_json(out / CONFIG_FILE, {"config": config.to_dict(), "base": str(args.config),
+                                            "overrides": list(args.overrides), "differs_from_paper": notes,
+                                            "data": [str(p) for p in args.data], "val": [str(p) for p in args.val]})
+        trainer = Trainer(config, args.data, args.val, out, ctx)
+        if ctx.is_main:
+            start = f"resuming after epoch {trainer.epoch}" if trainer.epoch else "starting"
+            print(f"{len(trainer.train_set)} training and {len(trainer.val_set)} validation frames, "
+                  f"{sum(p.numel() for p in trainer.policy.parameters())} parameters; {start}")
+        history = trainer.fit()
+        if ctx.is_main and history:
+            print(f"best validation MAE {trainer.best_mae:.6f} 1/m; policy in {out / BEST_FILE}")
+    finally:
+        distributed.shutdown()
+    return 0
+
+
+def add_train(sub: argparse._SubParsersAction) -> None:
+    """The `lidarnav train` sub-command."""
+    cpu = "\n".join(f"  {k}={getattr(PRESETS['cpu'][0], k)}: {why}" for k, why in preset_notes("cpu").items())
+    p = sub.add_parser("train", help="train a policy on sample caches",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog=f"The cpu preset differs from the paper's recipe in:\n{cpu}\n"
+                              "Variants: --set head=deterministic, map=false (LiDAR-only, lane-stable frames), "
+                              "rotation_aug=false, backbone=pointnet. Multi-GPU: torchrun --nproc-per-node N "
+                              "-m lidarnav.cli train ...")
+    p.add_argument("--config", default="cpu", help="preset (paper, cpu) or a JSON file of settings (default %(default)s)")
+    p.add_argument("--data", nargs="+", metavar="CACHE", help="training sample caches (lidarnav prepare)")
+    p.add_argument("--val", nargs="+", metavar="CACHE", help="validation caches, from held-out drives")
+    p.add_argument("--out", metavar="RUN", help="run folder (resumed if it holds a run)")
+    p.add_argument("--set", nargs="*", default=[], dest="overrides", metavar="KEY=VALUE",
+                   help="override settings, e.g. --set lr=1e-3 epochs=5")
+    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
+    p.add_argument("--print-config", action="store_true", help="print the settings as JSON and exit")
+    p.set_defaults(func=_train_command)

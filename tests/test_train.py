@@ -1,0 +1,210 @@
+"""Training: presets, overrides, the loss, AUROC, corrupted scans, checkpoints and exact resume.
+
+The runs are tiny (a handful of real KITTI scans at coarse voxels) so the whole file stays fast.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import mannwhitneyu
+
+from lidarnav.cli import main
+from lidarnav.data.dataset import PrepareConfig, SampleCache, collate, prepare
+from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
+from lidarnav.data.labels import LabelConfig
+from lidarnav.data.routemap import MapConfig
+from lidarnav.models.checkpoint import FORMAT_VERSION, load_policy, read_checkpoint, save_checkpoint
+from lidarnav.models.evidential import NIG
+from lidarnav.models.heads import PolicyOutput
+from lidarnav.train.distributed import DistContext
+from lidarnav.train.config import TrainConfig, load_config, preset, preset_notes
+from lidarnav.train.trainer import BEST_FILE, HISTORY_FILE, RESUME_FILE, Trainer, auroc, policy_loss
+
+from test_dataset import make_drive  # real KITTI scans with real OXTS as a drive
+
+VOXEL = 2.0  # coarse, for speed: the runs test the machinery, not the driving
+TINY = TrainConfig(voxel_size=VOXEL, epochs=2, batch_size=4, lr=1e-3, max_samples=8, val_max_samples=6,
+                   val_batch_size=6, workers=0, hidden=(32,), seed=3)
+
+
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    config = PrepareConfig(voxel_size=VOXEL, shard_size=8, labels=LabelConfig(k=4), map=MapConfig(size=32, extent=80.0))
+    train = prepare([make_drive(root / "drive_a", with_map=True, n=24)], root / "train", config)
+    val = prepare([make_drive(root / "drive_b", with_map=True, n=16)], root / "val", config)
+    assert train["samples"] > 8 and val["samples"] > 6
+    return root / "train", root / "val"
+
+
+# ---------------------------------------------------------------------------- configuration
+
+
+def test_paper_preset_is_the_papers_recipe():
+    c = preset("paper")
+    assert (c.betas, c.weight_decay, c.lr, c.batch_size, c.epochs, c.voxel_size) == ((0.9, 0.999), 1e-4, 3e-3, 64, 250, 0.2)
+    assert (c.l1_weight, c.sigma, c.head, c.backbone, c.rotation_aug) == (1000.0, 1 / 15, "hybrid", "fastlidarnet", True)
+    cpu = preset("cpu")
+    notes = preset_notes("cpu")
+    changed = {k for k, v in cpu.to_dict().items() if v != c.to_dict()[k]}
+    assert changed == set(notes) and cpu.voxel_size == 0.4  # every change from the paper says why
+
+
+def test_overrides_parse_types_and_refuse_nonsense(tmp_path):
+    c = preset("paper").with_overrides(["lr=1e-3", "epochs=5", "map=false", "head=deterministic",
+                                        "hidden=64,32", "val_faults=[\"blackout\"]", "voxel_size=1"])
+    assert (c.lr, c.epochs, c.map, c.head, c.hidden, c.val_faults, c.voxel_size) == \
+        (1e-3, 5, False, "deterministic", (64, 32), ("blackout",), 1.0)
+    assert c.train_maneuvers == ("lane_stable",)  # LiDAR-only trains on lane-stable frames
+    assert preset("paper").train_maneuvers is None
+    for bad in (["lr"], ["nope=1"], ["epochs=two"], ["head=big"], ["lr=-1"], ["val_faults=frozen"], ["map=maybe"]):
+        with pytest.raises(ValueError):
+            preset("paper").with_overrides(bad)
+    path = tmp_path / "c.json"
+    path.write_text(json.dumps(c.to_dict()))
+    assert load_config(path) == c
+    path.write_text('{"epochs": 3, "lr": 0.01}')
+    assert load_config(path) == TrainConfig(epochs=3, lr=0.01)
+    for text in ("[1, 2]", '{"learning_rate": 1}', "{not json"):
+        path.write_text(text)
+        with pytest.raises(ValueError):
+            load_config(path)
+
+
+# ---------------------------------------------------------------------------- pieces
+
+
+def test_auroc_equals_mann_whitney_and_a_hand_count():
+    # positives 3, 2, 2 against negatives 1, 2: pairs won 2 + 1 + 1, ties 0 + 1 + 1 -> (4 + 1) / 6
+    assert auroc([3.0, 2.0, 2.0], [1.0, 2.0]) == pytest.approx(5 / 6)
+    rng = np.random.default_rng(0)
+    pos, neg = rng.normal(0.5, 1, 300).round(1), rng.normal(0, 1, 200).round(1)  # many ties
+    u = mannwhitneyu(pos, neg, alternative="two-sided").statistic
+    assert auroc(pos, neg) == pytest.approx(u / (300 * 200), abs=1e-12)
+    assert auroc([5.0], [1.0, 2.0]) == 1.0 and auroc([0.0], [1.0]) == 0.0
+    with pytest.raises(ValueError):
+        auroc([], [1.0])
+    with pytest.raises(ValueError):
+        auroc([np.nan], [1.0])
+
+
+def test_deterministic_loss_by_hand_and_hybrid_loss_used():
+    cfg = TrainConfig()
+    y = torch.tensor([[0.0, 1 / 15]])
+    x = torch.tensor([[0.001, 1 / 15 + 0.002]])
+    expected = 1000 * (0.001 * 2.0 + 0.002 * (1 + math.exp(-0.5)))
+    assert policy_loss(PolicyOutput(x, None), y, cfg).item() == pytest.approx(expected, rel=1e-5)
+    one = torch.ones_like(x)
+    nig = NIG(x.clone(), one, 2 * one, one)
+    hybrid = policy_loss(PolicyOutput(x, nig), y, cfg).item()
+    nll_only = policy_loss(PolicyOutput(x, nig), y, TrainConfig(l1_weight=0.0, reg_weight=0.0)).item()
+    assert hybrid > expected and nll_only != 0.0
+    with pytest.raises(ValueError):
+        policy_loss(PolicyOutput(x[:, :1], None), y, cfg)
+
+
+def test_corrupted_scans():
+    rng = np.random.default_rng(1)
+    n = 4000
+    r, az = rng.uniform(4, 40, n), rng.uniform(-math.pi, math.pi, n)
+    scan = np.stack([r * np.cos(az), r * np.sin(az), rng.uniform(-1.5, 1, n), rng.uniform(0, 1, n)], 1).astype(np.float32)
+    assert corrupt_scan(scan, "blackout", rng).shape == (0, 4)
+    # sector: a 90 degree wedge is gone and nothing else; its centre is the first draw of the generator
+    centre = np.random.default_rng(7).uniform(-math.pi, math.pi)
+    kept = corrupt_scan(scan, "sector", np.random.default_rng(7))
+    off = np.degrees(np.abs(np.angle(np.exp(1j * (az - centre)))))
+    assert len(kept) == int((off > 45).sum()) and len(kept) < 0.8 * n
+    np.testing.assert_array_equal(kept, scan[off > 45])
+    # noise: ranges move by N(0, 0.5) along the ray, plus 20 % clutter within 30 m
+    noisy = corrupt_scan(scan, "noise", rng, ScanFaultConfig(noise_std=0.5))
+    assert len(noisy) == n + round(0.2 * n)
+    dr = np.linalg.norm(noisy[:n, :3], axis=1) - np.linalg.norm(scan[:, :3], axis=1)
+    assert abs(dr.std() - 0.5) < 0.03 and abs(dr.mean()) < 0.03
+    assert np.linalg.norm(noisy[n:, :2], axis=1).max() <= 30.0
+    with pytest.raises(ValueError):
+        corrupt_scan(scan, "frozen", rng)
+    with pytest.raises(ValueError):
+        corrupt_scan(scan[:, :3], "noise", rng)
+
+
+# ---------------------------------------------------------------------------- runs
+
+
+def _weights(path: Path) -> dict:
+    return read_checkpoint(path)["state_dict"]
+
+
+def test_command_line_run_then_validation_figures_recomputed(caches, tmp_path):
+    train, val = caches
+    run = tmp_path / "run"
+    overrides = [f"{k}={json.dumps(v)}" for k, v in TINY.to_dict().items()]
+    assert main(["train", "--config", "paper", "--data", str(train), "--val", str(val), "--out", str(run),
+                 "--set", *overrides]) == 0
+    history = json.loads((run / HISTORY_FILE).read_text())
+    assert [h["epoch"] for h in history] == [1, 2]
+    last = history[-1]
+    assert len(last["val_mae"]) == 4 and last["val_frames"] == 6 and math.isfinite(last["val_nll"])
+    for key in ("val_auroc", "val_auroc_blackout", "val_auroc_noise", "val_auroc_sector"):
+        assert 0.0 <= last[key] <= 1.0
+    assert list((run / "tb").iterdir())  # TensorBoard event file
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["config"] == TINY.to_dict() and saved["base"] == "paper"
+
+    # the best checkpoint loads for deployment and reproduces its epoch's validation MAE
+    policy, record = load_policy(run / BEST_FILE)
+    assert record["format_version"] == FORMAT_VERSION and record["code_version"].startswith("0.")
+    assert record["prepare_config"]["voxel_size"] == VOXEL and record["train_config"] == TINY.to_dict()
+    best = min(history, key=lambda h: h["val_mae_mean"])
+    assert record["metrics"]["epoch"] == best["epoch"]
+    data = SampleCache(val)
+    pick = np.unique(np.linspace(0, len(data) - 1, 6).round().astype(int))
+    batch = collate([data[int(i)] for i in pick])
+    with torch.no_grad():
+        x = policy(batch["lidar"], batch["map"]).x
+    assert (x - batch["y"]).abs().mean().item() == pytest.approx(best["val_mae_mean"], rel=1e-5)
+
+
+def test_killed_and_resumed_run_ends_with_the_same_weights(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=2", "map=false", "head=deterministic", "max_samples=6"])
+    Trainer(config, [train], [val], tmp_path / "a", progress=False).fit()
+    first = Trainer(config, [train], [val], tmp_path / "b", progress=False)
+    assert first.lr_at(0) == config.lr and first.lr_at(first.total_steps // 2) == pytest.approx(config.lr / 2)
+    first.fit(max_epochs=1)
+    del first  # "killed" after epoch 1; a half-written file is left over
+    (tmp_path / "b" / f".{RESUME_FILE}.tmp").write_bytes(b"half a checkpo")
+    resumed = Trainer(config, [train], [val], tmp_path / "b", progress=False)
+    assert resumed.epoch == 1
+    resumed.fit()
+    a, b = _weights(tmp_path / "a" / RESUME_FILE), _weights(tmp_path / "b" / RESUME_FILE)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    # and the weights did change in training
+    fresh = Trainer(config.with_overrides(["epochs=1"]), [train], [val], tmp_path / "c", progress=False)
+    assert not all(torch.equal(v, a[k]) for k, v in fresh.policy.state_dict().items())
+    with pytest.raises(ValueError, match="other settings"):
+        Trainer(config.with_overrides(["lr=0.5"]), [train], [val], tmp_path / "b", progress=False)
+
+
+def test_bad_inputs(caches, tmp_path):
+    train, val = caches
+    with pytest.raises(ValueError, match="voxels"):
+        Trainer(TINY.with_overrides(["voxel_size=0.2"]), [train], [val], tmp_path / "r", progress=False)
+    with pytest.raises(ValueError, match="not a sample cache"):
+        Trainer(TINY, [tmp_path], [val], tmp_path / "r", progress=False)
+    with pytest.raises(ValueError, match="divide"):
+        Trainer(TINY.with_overrides(["batch_size=3"]), [train], [val], tmp_path / "r", progress=False,
+                ctx=DistContext(world_size=2))
+    good = tmp_path / "ok.pt"
+    save_checkpoint({"format": "lidarnav-policy", "format_version": FORMAT_VERSION + 1}, good)
+    with pytest.raises(ValueError, match="format version"):
+        read_checkpoint(good)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x80\x02 truncated")
+    with pytest.raises(ValueError, match="not a readable"):
+        read_checkpoint(bad)
