@@ -135,3 +135,20 @@ def test_random_route_skips_closed_loop_roads():
     assert g.has_edge(1, 1)
     route = random_route(g, np.random.default_rng(0), 1000.0)
     assert all(a != b for a, b in zip(route[:-1], route[1:]))
+
+
+def test_junctions_of_a_long_route_sit_at_their_nodes():
+    """Cut corners make the path shorter than the centre line; junctions must still be found."""
+    g = _grid(n=5, block=60.0)
+    route = random_route(g, np.random.default_rng(8), 4000.0)
+    path = lane_path(g, route)
+    s_junctions = [j.s for j in path.junctions]
+    assert len(s_junctions) == len(route) - 2
+    assert all(b > a for a, b in zip(s_junctions, s_junctions[1:]))
+    for j in path.junctions:
+        node = np.array([g.nodes[j.node]["x"], g.nodes[j.node]["y"]])
+        near = np.abs(path.s - j.s) < 40.0
+        dist = np.linalg.norm(path.xy - node, axis=1)
+        # the junction is where the path passes its node (not a stretch that drifted away)
+        assert dist[np.argmin(np.abs(path.s - j.s))] < dist[near].min() + 0.5
+        assert dist[near].min() < 12.0

@@ -70,6 +70,7 @@ class LanePath:
         if s_hint is not None:
             lo = max(int(np.searchsorted(self.s, s_hint + window[0])) - 1, 0)
             hi = min(int(np.searchsorted(self.s, s_hint + window[1])) + 1, len(self.s) - 1)
+            lo = min(lo, hi - 1)  # a hint past either end still searches the nearest stretch
         a, b = self.xy[lo:hi], self.xy[lo + 1:hi + 1]
         ab = b - a
         seg2 = np.maximum((ab ** 2).sum(1), 1e-12)
@@ -176,14 +177,19 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
             pieces.append(bridge)
         pieces.append(piece)
         centre.append(edges[i]["geometry"] if i == 0 else edges[i]["geometry"][1:])
-    xy, s = _resample(np.vstack(pieces), step)
+    joined = np.vstack(pieces)
+    s_joined = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(joined, axis=0), axis=1))])
+    xy, s = _resample(joined, step)
     d = np.diff(xy, axis=0)
     heading = np.arctan2(d[:, 1], d[:, 0])
     heading = np.append(heading, heading[-1])
     path = LanePath(list(nodes), xy, s, heading, np.zeros(len(s)), [], np.vstack(centre))
+    # arc length along the built path at the middle of each bridge (pieces alternate lane, bridge):
+    # the centre-line lengths overstate it, since every corner is cut
+    along = s_joined[np.cumsum([len(p) for p in pieces]) - 1]
     for k, node in enumerate(nodes[1:-1]):
         nx_, ny_ = graph.nodes[node]["x"], graph.nodes[node]["y"]
-        s_hint = sum(lengths[:k + 1])
+        s_hint = min(0.5 * (along[2 * k] + along[2 * k + 1]), float(s[-1]))
         sj, _, _ = path.project(nx_, ny_, s_hint, window=(-30.0, 30.0))
         junctions.append(Junction(sj, node, turns[k]))
     path.junctions = junctions
