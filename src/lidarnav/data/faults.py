@@ -35,10 +35,11 @@ class ScanFaultConfig:
 
 
 def corrupt_scan(scan: np.ndarray, kind: str, rng: np.random.Generator,
-                 config: ScanFaultConfig = ScanFaultConfig()) -> np.ndarray:
+                 config: ScanFaultConfig = ScanFaultConfig(), sector_centre: float | None = None) -> np.ndarray:
     """The scan [N, 4] (x y z reflectance, sensor frame) as a `kind` failure shows it; float32.
 
-    The sector's direction and the noise are drawn from `rng`.
+    The noise is drawn from `rng`, and so is the sector's direction (rad) unless `sector_centre`
+    holds it (a blocked window stays put over the frames of one failure).
     """
     scan = np.asarray(scan, dtype=np.float32)
     if scan.ndim != 2 or scan.shape[1] != 4:
@@ -48,7 +49,7 @@ def corrupt_scan(scan: np.ndarray, kind: str, rng: np.random.Generator,
     if kind == "blackout":
         return np.zeros((0, 4), np.float32)
     if kind == "sector":
-        centre = rng.uniform(-math.pi, math.pi)
+        centre = rng.uniform(-math.pi, math.pi) if sector_centre is None else sector_centre
         az = np.arctan2(scan[:, 1], scan[:, 0])
         off = np.abs(np.remainder(az - centre + math.pi, 2 * math.pi) - math.pi)
         return scan[off > math.radians(config.sector_deg) / 2]

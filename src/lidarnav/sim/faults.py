@@ -4,9 +4,10 @@ Each time the car passes another `every_m` metres, a failure of one of `kinds` (
 seeded generator) takes over the next `frames` scans:
   blackout  no returns at all;
   frozen    the last scan before the failure, repeated (a stalled driver or network link);
-  noise     every range perturbed by `noise_std` m along its ray, plus spurious returns
-            (`clutter` times as many as real points) scattered within `clutter_range` m;
-  sector    no returns within one azimuth sector of `sector_deg` degrees (a blocked window).
+  noise     ranges perturbed along their rays plus spurious returns;
+  sector    no returns within one azimuth sector (a blocked window), in place for the whole failure.
+What a single corrupted scan looks like is defined once, in lidarnav.data.faults, so training-time
+validation and the closed loop corrupt scans the same way.
 """
 
 from __future__ import annotations
@@ -16,26 +17,25 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
+
 FAULT_KINDS = ("blackout", "frozen", "noise", "sector")
 
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Which failures, how often (m) and for how long (frames), and their strengths."""
+    """Which failures, how often (m) and for how long (frames), and how strong (`scan`)."""
 
     kinds: tuple[str, ...] = FAULT_KINDS
     every_m: float = 50.0
     frames: int = 5
-    noise_std: float = 0.5
-    clutter: float = 0.2
-    clutter_range: float = 30.0
-    sector_deg: float = 90.0
+    scan: ScanFaultConfig = ScanFaultConfig()
 
     def __post_init__(self) -> None:
         unknown = set(self.kinds) - set(FAULT_KINDS)
         if not self.kinds or unknown:
             raise ValueError(f"fault kinds must be a non-empty subset of {FAULT_KINDS}, got {self.kinds}")
-        if not self.every_m > 0 or self.frames < 1 or self.noise_std < 0 or self.clutter < 0:
+        if not self.every_m > 0 or self.frames < 1:
             raise ValueError(f"invalid fault configuration: {self}")
 
 
@@ -75,24 +75,6 @@ class FaultInjector:
         return self._corrupt(scan), self._kind
 
     def _corrupt(self, scan: np.ndarray) -> np.ndarray:
-        cfg, kind = self.config, self._kind
-        if kind == "blackout":
-            return np.zeros((0, 4), np.float32)
-        if kind == "frozen":
+        if self._kind == "frozen":
             return self._last_clean.copy()
-        if kind == "sector":
-            az = np.arctan2(scan[:, 1], scan[:, 0])
-            inside = np.abs(np.remainder(az - self._sector + math.pi, 2 * math.pi) - math.pi)
-            return scan[inside > math.radians(cfg.sector_deg) / 2]
-        # noise burst
-        rng = self.rng
-        rng_xyz = np.linalg.norm(scan[:, :3], axis=1, keepdims=True)
-        rays = scan[:, :3] / np.maximum(rng_xyz, 1e-6)
-        noisy = scan.copy()
-        noisy[:, :3] += rays * rng.normal(0.0, cfg.noise_std, (len(scan), 1))
-        n = int(round(cfg.clutter * len(scan)))
-        r = cfg.clutter_range * np.sqrt(rng.uniform(0.0, 1.0, n))
-        a = rng.uniform(-math.pi, math.pi, n)
-        spurious = np.stack([r * np.cos(a), r * np.sin(a), rng.uniform(-1.7, 2.0, n),
-                             rng.uniform(0.0, 1.0, n)], axis=1).astype(np.float32)
-        return np.vstack([noisy, spurious])
+        return corrupt_scan(scan, self._kind, self.rng, self.config.scan, sector_centre=self._sector)
