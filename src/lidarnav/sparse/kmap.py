@@ -174,8 +174,8 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
 
     Offsets o and -o have mirrored pairs, so only half the kernel is searched. Offsets sharing
     (ox, oy) form a column of consecutive keys (z is the fastest digit), so one searchsorted per
-    column finds the window where all of its z offsets can only be, and a gather of that window
-    resolves them: 4 searches for a 3x3x3 kernel instead of 26.
+    column finds the window where all of its z offsets can only be, and a few gathers of that
+    window resolve them: 4 searches for a 3x3x3 kernel instead of 26.
     """
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
@@ -196,7 +196,6 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
     def index(ax: int, ay: int, az: int) -> int:
         return (ax * k + ay) * k + az
 
-    span = 2 * r * dilation + 1  # keys a column window can hold
     # int32 rows through the search (half the memory traffic); the map keeps int64
     rows32 = torch.arange(n, dtype=torch.int32, device=dev)
     none = torch.full((n,), -1, dtype=torch.int32, device=dev)
@@ -207,16 +206,21 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
             continue  # mirrored from (-ox, -oy)
         base = keys + packer.delta((ox, oy, 0))
         own = (ox, oy) == (0, 0)
-        # own column: the sites above i are the rows after i
-        start = rows32 + 1 if own else torch.searchsorted(keys, base - r * dilation, out_int32=True)
-        wanted = [(iz, oz) for iz, oz in zs if oz > 0 or not own]
-        # keys are unique and sorted, so at most one window slot holds base + oz
+        # the window starts at the first key >= base + lowest; in its own column that is the row
+        # after i, and only the offsets above i are searched (those below are their mirrors)
+        lowest = 1 if own else -r * dilation
+        wanted = [(iz, oz) for iz, oz in zs if oz >= lowest]
+        if not wanted:
+            continue  # a 1x1x1 kernel: the identity alone
+        start = rows32 + 1 if own else torch.searchsorted(keys, base + lowest, out_int32=True)
+        # keys are unique integers, sorted: base + oz can only sit in window slots 0 .. oz - lowest
         found = {iz: none for iz, _ in wanted}
-        for m in range(span):
+        for m in range(max(oz for _, oz in wanted) - lowest + 1):
             cand = (start + m).clamp_(max=n - 1)
             diff = keys.index_select(0, cand) - base
             for iz, oz in wanted:
-                found[iz] = torch.where(diff == oz, cand, found[iz])
+                if m <= oz - lowest:
+                    found[iz] = torch.where(diff == oz, cand, found[iz])
         for iz, _ in wanted:
             sel = (found[iz] >= 0).nonzero().squeeze(1)
             nbr = found[iz].index_select(0, sel).to(torch.int64)
