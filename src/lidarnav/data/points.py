@@ -22,7 +22,9 @@ def filter_points(points: np.ndarray | torch.Tensor, min_range: float = MIN_RANG
     pts = torch.as_tensor(points, dtype=torch.float32)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must be [N, C >= 3] with x y z first, got shape {tuple(pts.shape)}")
-    keep = torch.isfinite(pts).all(dim=1) & (pts[:, :3].norm(dim=1) >= min_range)
+    x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+    # squared ranges (no square root); a row sum is finite exactly when all of its entries are
+    keep = (x * x + y * y + z * z >= min_range * min_range) & torch.isfinite(pts.sum(1))
     return pts[keep]
 
 

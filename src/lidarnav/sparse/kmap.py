@@ -8,6 +8,7 @@ loop over voxels. Offsets follow ``itertools.product(range(k), repeat=3)``: offs
 from __future__ import annotations
 
 import itertools
+import warnings
 from dataclasses import dataclass, field
 
 import torch
@@ -70,7 +71,9 @@ class ExecPlan:
             torch.cumsum(torch.bincount(dst, minlength=n), 0, out=crow[1:])
             cols = self.real.index_select(0, order)
             ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
-            mat = torch.sparse_csr_tensor(crow, cols, ones, size=(n, self.rows), check_invariants=False)
+            with warnings.catch_warnings():  # "sparse CSR support is in beta": we use mm alone
+                warnings.simplefilter("ignore", UserWarning)
+                mat = torch.sparse_csr_tensor(crow, cols, ones, size=(n, self.rows), check_invariants=False)
             self._mats[key] = mat
         return mat
 
