@@ -53,11 +53,20 @@ def to_input(points: torch.Tensor) -> sparse.SparseTensor:
     return sparse.sparse_collate([coords], [feats])
 
 
+def ready(kmap: sparse.KernelMap) -> sparse.KernelMap:
+    """A kernel map with its execution plan and forward scatter matrix built (what a conv would
+    otherwise build on first use): all the index work of a forward pass."""
+    plan = kmap.plan()
+    if plan is not None:
+        plan.scatter(False, torch.float32)
+    return kmap
+
+
 def build_maps(x: sparse.SparseTensor, levels: int = 4) -> None:
     stride = 1
     for _ in range(levels):
-        x.maps.submanifold(stride, 3, 1)
-        x.maps.downsample(stride, 2, 2)
+        ready(x.maps.submanifold(stride, 3, 1))
+        ready(x.maps.downsample(stride, 2, 2)[1])
         stride *= 2
 
 
@@ -72,8 +81,8 @@ def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> 
     for level in range(4):
         coords = cache_src.maps.coords(stride)
         fresh = lambda: sparse.SparseTensor(torch.zeros(len(coords), 1), coords, stride=stride)  # noqa: E731
-        t_subm = timed(lambda: fresh().maps.submanifold(stride, 3, 1), repeats)
-        t_down = timed(lambda: fresh().maps.downsample(stride, 2, 2), repeats)
+        t_subm = timed(lambda: ready(fresh().maps.submanifold(stride, 3, 1)), repeats)
+        t_down = timed(lambda: ready(fresh().maps.downsample(stride, 2, 2)[1]), repeats)
         kmap = cache_src.maps.submanifold(stride, 3, 1)
         rows.append({
             "level": level, "stride": stride, "voxels": len(coords),

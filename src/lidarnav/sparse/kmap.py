@@ -255,7 +255,7 @@ def strided_map(
     rows = torch.arange(n, device=dev)
     if kernel_size == stride:
         rem = coords[:, 1:] - stride * torch.div(coords[:, 1:], stride, rounding_mode="floor")
-        offset_id = (rem[:, 0] * kernel_size + rem[:, 1]) * kernel_size + rem[:, 2]
+        offset_id = ((rem[:, 0] * kernel_size + rem[:, 1]) * kernel_size + rem[:, 2]).to(torch.int32)
         order = torch.argsort(offset_id, stable=True)
         counts = torch.bincount(offset_id, minlength=volume).tolist()
         in_idx = list(torch.split(rows[order], counts))
