@@ -75,7 +75,6 @@ class LidarSensor:
         e, a = np.meshgrid(el, az)  # azimuth-major: one firing of all lasers per step
         self.directions = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
                                    -1).reshape(-1, 3).astype(np.float32)
-        self._directions_t = np.ascontiguousarray(self.directions.T)
 
     @property
     def rays_per_scan(self) -> int:
@@ -95,11 +94,12 @@ class LidarSensor:
         """
         d = self.directions if directions is None else np.asarray(directions, np.float32).reshape(-1, 3)
         m = self.sensor_matrix(pose).astype(np.float32)
-        # [3, 3] @ [3, R] runs as one BLAS call; [R, 3] @ [3, 3] is many times slower in numpy
-        dt = self._directions_t if directions is None else np.ascontiguousarray(d.T)
         rays = np.empty((len(d), 6), np.float32)
         rays[:, :3] = m[:3, 3]
-        rays[:, 3:] = (m[:3, :3] @ dt).T
+        # rotate with elementwise ops, not a BLAS matmul: BLAS worker threads keep spinning after
+        # the call and take the cores from Embree's ray casting (a cast then costs twice as long)
+        r = m[:3, :3]
+        rays[:, 3:] = d[:, 0:1] * r[:, 0] + d[:, 1:2] * r[:, 1] + d[:, 2:3] * r[:, 2]
         dw = rays[:, 3:]
         ans = self._scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self.config.threads)
         t = ans["t_hit"].numpy()
