@@ -156,11 +156,13 @@ _CPU_CHANGES = {
                         "lane keeping accuracy stays close (design notes); prepare the cache with --voxel-size 0.4"),
     "batch_size": (16, "a batch of 64 takes several seconds on two cores; 16 gives four times the steps"),
     "lr": (1e-3, "a smaller batch has noisier gradients: the peak lr is lowered with it"),
-    "epochs": (12, "with max_samples the whole run stays within about 1.5 h at ~8 scans/s"),
+    "epochs": (12, "with max_samples about 29k scans: some 35 min at the 15 scans/s of one core, under 2 h when shared"),
     "max_samples": (2400, "every n-th frame of the drives: 10 Hz neighbours are nearly the same scan"),
     "val_max_samples": (240, "validation (clean plus one corrupted copy of each frame) under a minute"),
     "val_batch_size": (16, "memory and latency per validation step like training's"),
-    "workers": (1, "one loader process augments the next batch while the two cores compute"),
+    "workers": (1, "one loader process augments the next batch on the second core"),
+    "threads": (1, "one compute thread: on a shared core OpenMP threads spin-wait, and two threads ran "
+                   "a training step several times slower than one"),
 }
 PRESETS["cpu"] = (TrainConfig(**{k: v for k, (v, _) in _CPU_CHANGES.items()}),
                   {k: why for k, (_, why) in _CPU_CHANGES.items()})
