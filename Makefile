@@ -33,10 +33,9 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m pytest -q
 
-# Until the closed-loop evaluation lands, the main job is the sparse-engine benchmark.
+# Lane-stable driving with a LiDAR failure every 50 m under the three fusions, with a report.
 demo: $(STAMP)
-	@echo "lidarnav demo: the closed-loop evaluation is not built yet; running the sparse-engine benchmark"
-	$(PY) benchmarks/sparse.py --json bench-results/sparse.json
+	$(VENV)/bin/lidarnav demo --out demo-report
 
 bench: $(STAMP)
 	$(PY) benchmarks/sparse.py --json bench-results/sparse.json
