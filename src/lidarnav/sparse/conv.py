@@ -275,7 +275,7 @@ class SparseConv3d(_SparseConvNd):
     def forward(self, x: SparseTensor) -> SparseTensor:
         self._check(x)
         coarse, kmap = x.maps.downsample(x.stride, self.kernel_size, self.stride)
-        return SparseTensor(self._apply_map(x, kmap), coarse, x.stride * self.stride, x.batch_size, x.maps)
+        return SparseTensor._derived(self._apply_map(x, kmap), coarse, x.stride * self.stride, x.batch_size, x.maps)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", stride={self.stride}"
@@ -293,7 +293,7 @@ class SparseInverseConv3d(_SparseConvNd):
         if x.stride % self.stride:
             raise ValueError(f"tensor stride {x.stride} is not a multiple of {self.stride}")
         fine, kmap = x.maps.upsample(x.stride, self.kernel_size, self.stride)
-        return SparseTensor(self._apply_map(x, kmap), fine, x.stride // self.stride, x.batch_size, x.maps)
+        return SparseTensor._derived(self._apply_map(x, kmap), fine, x.stride // self.stride, x.batch_size, x.maps)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", stride={self.stride}"

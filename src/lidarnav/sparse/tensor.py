@@ -126,11 +126,19 @@ class SparseTensor:
         self.maps = maps if maps is not None else MapCache()
         self.maps.set_coords(stride, coords)
 
+    @classmethod
+    def _derived(cls, feats, coords, stride, batch_size, maps) -> "SparseTensor":
+        """A layer's output: sites and maps from the engine itself, so nothing to validate
+        (the checks of __init__ cost a device sync per layer)."""
+        x = cls.__new__(cls)
+        x.feats, x.coords, x.stride, x.batch_size, x.maps = feats, coords, stride, batch_size, maps
+        return x
+
     def replace(self, feats: torch.Tensor) -> "SparseTensor":
         """The same sites (and maps) with new features."""
-        if feats.shape[0] != self.feats.shape[0]:
-            raise ValueError(f"new feats have {feats.shape[0]} rows, expected {self.feats.shape[0]}")
-        return SparseTensor(feats, self.coords, self.stride, self.batch_size, self.maps)
+        if feats.dim() != 2 or feats.shape[0] != self.feats.shape[0]:
+            raise ValueError(f"new feats have shape {tuple(feats.shape)}, expected [{self.feats.shape[0]}, C]")
+        return SparseTensor._derived(feats, self.coords, self.stride, self.batch_size, self.maps)
 
     @property
     def device(self) -> torch.device:
