@@ -203,6 +203,8 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
     rows32 = torch.arange(n, dtype=torch.int32, device=dev)
     none = torch.full((n,), -1, dtype=torch.int32, device=dev)
     zs = [(iz, (iz - r) * dilation) for iz in range(2 * r + 1)]
+    searched: list[int] = []  # offset indices searched (the other half are their mirrors)
+    neighbours: list[torch.Tensor] = []  # per searched offset: input row of each site, or -1
     for ax, ay in itertools.product(range(k), repeat=2):
         ox, oy = (ax - r) * dilation, (ay - r) * dilation
         if (ox, oy) < (0, 0):
@@ -225,10 +227,17 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
                 if m <= oz - lowest:
                     found[iz] = torch.where(diff == oz, cand, found[iz])
         for iz, _ in wanted:
-            sel = (found[iz] >= 0).nonzero().squeeze(1)
-            nbr = found[iz].index_select(0, sel).to(torch.int64)
-            fwd = index(ax, ay, iz)
-            back = index(k - 1 - ax, k - 1 - ay, k - 1 - iz)
+            searched.append(index(ax, ay, iz))
+            neighbours.append(found[iz])
+    if searched:
+        # compact all searched offsets at once: (offset, site) pairs in offset-major order
+        table = torch.stack(neighbours)
+        hit = table >= 0
+        counts = hit.sum(1).tolist()
+        sites = hit.nonzero()[:, 1]
+        nbrs = table[hit].to(torch.int64)
+        for fwd, sel, nbr in zip(searched, sites.split(counts), nbrs.split(counts)):
+            back = volume - 1 - fwd  # the mirrored offset -o
             out_idx[fwd], in_idx[fwd] = sel, nbr
             out_idx[back], in_idx[back] = nbr, sel
     return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
