@@ -46,7 +46,7 @@ class ExecPlan:
     counts: list[list[int]]  # real pairs per offset of each bucket
     take_in: torch.Tensor  # [P] input rows
     take_out: torch.Tensor  # [P] output rows, padding -> n_out
-    real: torch.Tensor  # buffer rows that hold a pair (not padding)
+    pairs: int  # buffer rows that hold a pair (the rest is padding)
     n_in: int
     n_out: int
     _mats: dict = field(default_factory=dict, repr=False)
@@ -65,11 +65,11 @@ class ExecPlan:
         mat = self._mats.get(key)
         if mat is None:
             n = self.n_in if to_input else self.n_out
-            dst = (self.take_in if to_input else self.take_out).index_select(0, self.real)
-            order = torch.sort(dst.to(torch.int32), stable=True).indices
+            # destination of every buffer row, padding rows -> n (sorted behind all real rows)
+            dst = torch.where(self.take_out < self.n_out, self.take_in, n) if to_input else self.take_out
+            cols = torch.sort(dst.to(torch.int32), stable=True).indices[: self.pairs]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=dst.device)
-            torch.cumsum(torch.bincount(dst, minlength=n), 0, out=crow[1:])
-            cols = self.real.index_select(0, order)
+            torch.cumsum(torch.bincount(dst, minlength=n + 1)[:n], 0, out=crow[1:])
             ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
             with warnings.catch_warnings():  # "sparse CSR support is in beta": we use mm alone
                 warnings.simplefilter("ignore", UserWarning)
@@ -153,7 +153,7 @@ class KernelMap:
             counts=[[counts[i] for i in group] for group in groups],
             take_in=torch.cat(take_in),
             take_out=take_out,
-            real=(take_out < self.n_out).nonzero().squeeze(1),
+            pairs=sum(counts[i] for group in groups for i in group),
             n_in=self.n_in,
             n_out=self.n_out,
         )
