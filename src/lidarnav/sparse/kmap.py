@@ -28,7 +28,7 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True) ->
 # Weight gradients reduce over all pairs of an offset. One long GEMM lets the BLAS split that
 # reduction across threads, which changes the bits with the thread count; buckets are padded to
 # whole chunks so the reduction runs over fixed-size chunks in a fixed order instead.
-CHUNK = 64
+CHUNK = 256
 
 
 @dataclass
