@@ -161,8 +161,9 @@ _CPU_CHANGES = {
     "val_max_samples": (240, "validation (clean plus one corrupted copy of each frame) under a minute"),
     "val_batch_size": (16, "memory and latency per validation step like training's"),
     "workers": (1, "one loader process augments the next batch on the second core"),
-    "threads": (1, "one compute thread: on a shared core OpenMP threads spin-wait, and two threads ran "
-                   "a training step several times slower than one"),
+    "threads": (1, "one compute thread beside the loader: two threads train 1.6x faster on two idle cores, "
+                   "but when the cores are shared OpenMP threads spin-wait and ran several times slower "
+                   "than one; on a machine of your own use --set threads=2"),
 }
 PRESETS["cpu"] = (TrainConfig(**{k: v for k, (v, _) in _CPU_CHANGES.items()}),
                   {k: why for k, (_, why) in _CPU_CHANGES.items()})

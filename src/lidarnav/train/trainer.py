@@ -37,7 +37,7 @@ from lidarnav.data.augment import AugmentConfig
 from lidarnav.data.dataset import PrepareConfig, SampleCache, collate
 from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
 from lidarnav.data.points import prepare_points
-from lidarnav.models.checkpoint import policy_record, read_checkpoint, save_checkpoint
+from lidarnav.models.checkpoint import code_version, policy_record, read_checkpoint, save_checkpoint
 from lidarnav.models.evidential import epistemic_var, hybrid_loss, nig_nll
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.models.policy import Policy, PolicyConfig
@@ -166,6 +166,7 @@ class Trainer:
         if config.threads:
             torch.set_num_threads(config.threads)
         self.config, self.out, self.ctx, self.progress = config, Path(out), ctx, progress
+        code_version()  # read now: checkpoints name the code this process started with, wherever HEAD moves
         augment = None
         if config.augment:
             augment = AugmentConfig() if config.rotation_aug else AugmentConfig(max_yaw=0.0)
