@@ -25,8 +25,9 @@ from lidarnav.eval.scenarios import SUITES, Scenario, suite_scenarios
 from lidarnav.sim.lidar import LidarConfig
 
 FUSIONS = ("none", "uniform", "evidential")
-# where a shipped checkpoint lives inside the package (so that a pip install carries it)
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[1] / "checkpoints" / "lidar_hybrid.pt"
+# the shipped policies live in the repository's checkpoints/ (with the commands that made them);
+# an installed copy of the package without the repository beside it has none
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lidar_hybrid.pt"
 
 
 def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
