@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+# Idle OpenMP threads sleep instead of spinning. Spinning threads take the cores from anything
+# else running (the ray caster, data workers, another job): with one other busy process on a
+# 2-core machine a closed-loop step went from 50 ms to 2 s. Set before torch is imported; an
+# explicit OMP_WAIT_POLICY in the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 # (module, function): each function takes the sub-parsers object and adds its own parser, whose
 # `func` default runs it. Imported lazily so that `lidarnav --help` stays fast and a missing
