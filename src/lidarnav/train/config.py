@@ -137,7 +137,7 @@ def _parse_value(text: str, kind, key: str):
     origin = typing.get_origin(kind)
     if origin is tuple:
         return value if isinstance(value, (list, str)) else [value]
-    if kind is bool and isinstance(text, str) and text.lower() in ("true", "false", "yes", "no", "on", "off", "1", "0"):
+    if kind is bool and text.lower() in ("true", "false", "yes", "no", "on", "off", "1", "0"):
         return text.lower() in ("true", "yes", "on", "1")
     if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
         return float(value)
