@@ -11,6 +11,7 @@ from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
 from lidarnav.data.routemap import RouteMapper
 from lidarnav.deploy import GpsFix, Odometry, Runtime
 from lidarnav.models import Policy, PolicyConfig, nig_from_raw
+from lidarnav.models.checkpoint import policy_record, save_checkpoint
 from lidarnav.sparse import global_avg_pool
 
 K = 4
@@ -140,8 +141,7 @@ def test_real_policy_and_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     policy = Policy(PolicyConfig(map=False, k=K, hidden=(32,)))
     path = tmp_path / "policy.pt"
-    torch.save({"policy_config": policy.config.to_dict(), "state_dict": policy.state_dict(),
-                "prepare_config": PREP.to_json()}, path)
+    save_checkpoint(policy_record(policy, prepare_config=PREP.to_json()), path)
     scan = _scan(np.random.default_rng(5))
     a = Runtime(policy, prepare=PREP).step(scan, Odometry(0.0, 8.0, 0.0))
     loaded = Runtime(path)

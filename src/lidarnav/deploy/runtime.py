@@ -29,8 +29,9 @@ from lidarnav.data.points import prepare_points
 from lidarnav.data.routemap import RouteMapper, match_to_route
 from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
 from lidarnav.deploy.odometry import OdometryEKF
+from lidarnav.models import checkpoint
 from lidarnav.models.evidential import epistemic_var, predictive_var
-from lidarnav.models.policy import Policy, PolicyConfig
+from lidarnav.models.policy import Policy
 from lidarnav.sparse import sparse_collate
 
 
@@ -97,14 +98,10 @@ class _RouteTrack:
 
 
 def load_policy(path: str | os.PathLike) -> tuple[Policy, PrepareConfig | None]:
-    """A policy from a checkpoint: a dict with `policy_config` (PolicyConfig.to_dict()),
-    `state_dict` and, optionally, `prepare_config` (the training cache's PrepareConfig.to_json())."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or not {"policy_config", "state_dict"} <= set(ckpt):
-        raise ValueError(f"{path} is not a policy checkpoint (needs policy_config and state_dict)")
-    policy = Policy(PolicyConfig.from_dict(ckpt["policy_config"]))
-    policy.load_state_dict(ckpt["state_dict"])
-    prepare = ckpt.get("prepare_config")
+    """A policy from a checkpoint (format and version checked by models.checkpoint) and the
+    training cache's PrepareConfig stored with it, if any."""
+    policy, record = checkpoint.load_policy(path)
+    prepare = record.get("prepare_config")
     return policy, None if prepare is None else PrepareConfig.from_json(prepare)
 
 
