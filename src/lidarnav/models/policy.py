@@ -14,13 +14,14 @@ reads it back.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
 from torch import nn
 
 from lidarnav import sparse
+from lidarnav.plain import PlainConfig
 
 from .fastlidarnet import FastLiDARNetBackbone
 from .heads import HEAD_KINDS, ControlHead, HeadKind, PolicyOutput
@@ -33,7 +34,7 @@ BACKBONES = {"fastlidarnet": FastLiDARNetBackbone, "pointnet": PointNetEncoder, 
 
 
 @dataclass(frozen=True)
-class PolicyConfig:
+class PolicyConfig(PlainConfig):
     """What a policy is: encoder kind, map input or not, head kind, K lookaheads `spacing` m apart.
 
     `in_channels` are the per-voxel features (mean x y z reflectance: 4); `map_channels` those of
@@ -57,19 +58,6 @@ class PolicyConfig:
         if self.k < 1 or not self.spacing > 0 or self.in_channels < 1 or self.map_channels < 1:
             raise ValueError(f"PolicyConfig needs k >= 1, spacing > 0 and positive channel counts: {self}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
-
-    def to_dict(self) -> dict:
-        """Plain types only (JSON-ready)."""
-        out = asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
-
-    @classmethod
-    def from_dict(cls, data: dict) -> PolicyConfig:
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig keys: {sorted(unknown)}")
-        return cls(**data)
 
 
 class Policy(nn.Module):

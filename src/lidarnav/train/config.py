@@ -16,17 +16,18 @@ from __future__ import annotations
 import json
 import os
 import typing
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 from lidarnav.data.drive import MANEUVERS
 from lidarnav.data.faults import SCAN_FAULT_KINDS
 from lidarnav.models.policy import BACKBONES
 from lidarnav.models.heads import HEAD_KINDS
+from lidarnav.plain import PlainConfig
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(PlainConfig):
     """Everything a training run depends on (stored in its checkpoints).
 
     maneuvers: the training frames' labels; empty means the paper's rule (all frames with the
@@ -103,17 +104,6 @@ class TrainConfig:
         if self.maneuvers:
             return self.maneuvers
         return None if self.map else ("lane_stable",)
-
-    def to_dict(self) -> dict:
-        """Plain types (tuples as lists): JSON-ready and storable in a weights_only checkpoint."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict) -> TrainConfig:
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown TrainConfig keys: {sorted(unknown)}")
-        return cls(**data)
 
     def with_overrides(self, pairs: typing.Iterable[str]) -> TrainConfig:
         """A copy with `key=value` overrides (see the module docstring)."""
