@@ -59,7 +59,7 @@ def test_naive_pairs_by_hand():
     assert found == {(0, 0, 0): [(0, 0), (1, 1), (2, 2), (3, 3)], (0, 0, 1): [(1, 0)], (0, 0, -1): [(0, 1)]}
     coarse, pairs = naive_strided_pairs(coords, 2, 2)
     assert coarse.tolist() == [[0, 0, 0, 0], [0, 0, 1, 0], [1, 0, 0, 0]]
-    found = {sparse.kernel_offsets(2, centred=False)[i]: list(zip(ins.tolist(), outs.tolist()))
+    found = {sparse.kernel_offsets(2)[i]: list(zip(ins.tolist(), outs.tolist()))
              for i, (ins, outs) in enumerate(pairs) if ins.numel()}
     assert found == {(0, 0, 0): [(0, 0), (2, 1), (3, 2)], (0, 0, 1): [(1, 0)]}
 

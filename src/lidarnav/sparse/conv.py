@@ -26,23 +26,23 @@ from torch import nn
 from .kmap import CHUNK, ExecPlan, KernelMap
 from .tensor import SparseTensor
 
-_deterministic: bool | None = None  # None: on for CPU, off for CUDA
+_deterministic_cuda = False
 
 
-def set_deterministic(mode: bool | None) -> None:
-    """Deterministic scatter: one index_add per offset (each output row hit at most once per
-    call, so no two float atomics meet). `None` (default): deterministic on CPU, bucketed on CUDA.
+def set_deterministic(mode: bool) -> None:
+    """Deterministic scatter on CUDA: add offset by offset (each index_add_ hits a row at most
+    once, so no two float atomics meet) instead of one sparse matmul per conv.
 
-    On CPU, index_add_ is sequential in index order, so the bucketed scatter gives the same bits
-    at any thread count too; on CUDA it uses atomics and so does not.
+    CPU is always deterministic: its sparse matmul is row-parallel and sums each row in a fixed
+    order, and weight gradients reduce in fixed chunks, so the bits do not depend on the thread
+    count (tested).
     """
-    global _deterministic
-    _deterministic = mode
+    global _deterministic_cuda
+    _deterministic_cuda = bool(mode)
 
 
 def _per_offset(device: torch.device) -> bool:
-    mode = _deterministic if _deterministic is not None else device.type == "cpu"
-    return bool(mode) and device.type != "cpu"
+    return _deterministic_cuda and device.type != "cpu"
 
 
 class _Workspace(threading.local):
@@ -88,8 +88,7 @@ def _scatter_add(out: torch.Tensor, buf: torch.Tensor, kmap: KernelMap, plan: Ex
     """Add the buffer rows into their output rows of `out` (input rows, for the input gradient).
 
     One sparse matmul with a cached 0/1 CSR matrix: row-parallel and in a fixed order, so the
-    bits do not depend on the thread count. The deterministic mode on CUDA adds offset by offset
-    instead (each index_add_ hits a row at most once, so no two float atomics meet).
+    bits do not depend on the thread count; set_deterministic(True) adds offset by offset on CUDA.
     """
     if not _per_offset(buf.device):
         return out.addmm_(plan.scatter(to_input, buf.dtype), buf)

@@ -55,13 +55,10 @@ class CoordPacker:
     def pack(self, coords: torch.Tensor) -> torch.Tensor:
         """Keys of coords [N, 4] (or [N, 3] spatial ones in batch item `bounds` lo[0])."""
         cols = coords.to(self.dtype).unbind(1)
-        if len(cols) == 3:
-            cols = (None,) + cols
-        key = None
-        for col, lo, radix in zip(cols, self.lo, self.radix):
-            if col is None:
-                continue
-            key = col - lo if key is None else (key * radix).add_(col).sub_(lo)
+        d = len(cols)  # 4, or 3 without the batch digit
+        key = cols[0] - self.lo[-d]
+        for col, lo, radix in zip(cols[1:], self.lo[1 - d:], self.radix[1 - d:]):
+            key = (key * radix).add_(col).sub_(lo)
         return key
 
     def unpack(self, keys: torch.Tensor) -> torch.Tensor:

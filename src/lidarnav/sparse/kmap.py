@@ -16,9 +16,9 @@ import torch
 from .coords import CoordPacker
 
 
-def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True) -> list[tuple[int, int, int]]:
-    """The offsets o_i of a kernel, in weight order. `centred=False` gives (ax, ay, az) themselves."""
-    r = (kernel_size - 1) // 2 if centred else 0
+def kernel_offsets(kernel_size: int, dilation: int = 1) -> list[tuple[int, int, int]]:
+    """The offsets o_i of a kernel, in weight order (for an even kernel: 0 .. k - 1)."""
+    r = (kernel_size - 1) // 2
     return [
         tuple((a - r) * dilation for a in axes)
         for axes in itertools.product(range(kernel_size), repeat=3)
@@ -29,6 +29,9 @@ def kernel_offsets(kernel_size: int, dilation: int = 1, centred: bool = True) ->
 # reduction across threads, which changes the bits with the thread count; buckets are padded to
 # whole chunks so the reduction runs over fixed-size chunks in a fixed order instead.
 CHUNK = 256
+# An offset joins a bucket while its pair count is at least this share of the bucket's largest,
+# which bounds the padding of the bucket's bmm.
+BUCKET_FILL = 0.8
 
 
 @dataclass
@@ -112,25 +115,22 @@ class KernelMap:
             self._transposed._transposed = self
         return self._transposed
 
-    def plan(self, min_fill: float = 0.8) -> ExecPlan | None:
-        """Bucketed execution plan (see ExecPlan), cached; None when no offset but the identity has pairs.
-
-        An offset joins the current bucket while its count is at least `min_fill` of the bucket's
-        largest, which bounds the padding waste; mirrored offsets of a submanifold map have equal
-        counts and always share a bucket.
-        """
-        if self._plan is not None or not any(
-            c for i, c in enumerate(self.pair_counts) if i != self.identity
-        ):
+    def plan(self) -> ExecPlan | None:
+        """Bucketed execution plan (see ExecPlan and BUCKET_FILL), cached; None when no offset but
+        the identity has pairs. Mirrored offsets of a submanifold map have equal counts and always
+        share a bucket."""
+        if self._plan is not None:
             return self._plan
         counts = self.pair_counts
         order = sorted(
             (i for i in range(self.kernel_volume) if i != self.identity and counts[i] > 0),
             key=lambda i: (-counts[i], i),
         )
+        if not order:
+            return None
         groups: list[list[int]] = []
         for i in order:
-            if groups and counts[i] >= min_fill * counts[groups[-1][0]]:
+            if groups and counts[i] >= BUCKET_FILL * counts[groups[-1][0]]:
                 groups[-1].append(i)
             else:
                 groups.append([i])
@@ -261,13 +261,12 @@ def strided_map(
     dev = coords.device
     volume = kernel_size**3
     offsets = kernel_offsets(kernel_size)
-    rows = torch.arange(n, device=dev)
     if kernel_size == stride:
-        rem = coords[:, 1:] - stride * torch.div(coords[:, 1:], stride, rounding_mode="floor")
+        rem = torch.remainder(coords[:, 1:], stride)  # floor semantics, also below zero
         offset_id = ((rem[:, 0] * kernel_size + rem[:, 1]) * kernel_size + rem[:, 2]).to(torch.int32)
-        order = torch.argsort(offset_id, stable=True)
+        order = torch.argsort(offset_id, stable=True)  # input rows, grouped by offset
         counts = torch.bincount(offset_id, minlength=volume).tolist()
-        in_idx = list(torch.split(rows[order], counts))
+        in_idx = list(torch.split(order, counts))
         out_idx = list(torch.split(inverse[order], counts))
         return KernelMap(n, coarse_keys.numel(), volume, in_idx, out_idx)
     in_idx, out_idx = [], []
