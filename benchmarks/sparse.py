@@ -19,22 +19,21 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from lidarnav import sparse
+from lidarnav.data.drive import read_scan
+from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, filter_points
 from lidarnav.models.fastlidarnet import FastLiDARNetBackbone
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 DENSE_SCAN = DATA / "kitti_dense_scan" / "000000.bin"
 RAW_SCANS = DATA / "kitti_raw_scans" / "velodyne_points" / "data"
-VOXEL = 0.2
-MIN_RANGE = 3.0
 
 
 def load_scan(path: Path) -> torch.Tensor:
-    pts = torch.from_numpy(np.fromfile(path, dtype=np.float32).reshape(-1, 4))
-    return pts[pts[:, :3].norm(dim=1) >= MIN_RANGE]
+    """A KITTI scan as the pipeline prepares it: points within 3 m and non-finite ones dropped."""
+    return filter_points(read_scan(path))
 
 
 def timed(fn, repeats: int) -> dict:
@@ -49,7 +48,7 @@ def timed(fn, repeats: int) -> dict:
 
 
 def to_input(points: torch.Tensor) -> sparse.SparseTensor:
-    coords, feats, _ = sparse.voxelize(points, VOXEL)
+    coords, feats, _ = sparse.voxelize(points, VOXEL_SIZE)
     return sparse.sparse_collate([coords], [feats])
 
 
@@ -74,7 +73,7 @@ def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> 
     """Kernel-map time and voxels of every level, and the time of every layer with warm maps."""
     rows = []
     x = to_input(points)
-    # maps of each level, timed on a cache that already holds the coarser coordinates' parents
+    # each level's index work, timed from a fresh tensor of that level's sites
     cache_src = to_input(points)
     build_maps(cache_src)
     stride = 1
@@ -160,7 +159,7 @@ def spconv_figures(points: torch.Tensor, repeats: int) -> dict | None:
     net = spc.SparseSequential(*layers).eval()
 
     def run():
-        coords, feats, _ = sparse.voxelize(points, VOXEL)
+        coords, feats, _ = sparse.voxelize(points, VOXEL_SIZE)
         coords = coords - coords.min(0).values
         shape = (coords.max(0).values + 1).tolist()
         idx = torch.cat([torch.zeros(len(coords), 1, dtype=torch.int32), coords], 1)
@@ -193,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "sparse",
         "machine": {"cpu_threads": torch.get_num_threads(), "cores": os.cpu_count(),
                     "torch": torch.__version__, "python": platform.python_version()},
-        "voxel_size_m": VOXEL, "min_range_m": MIN_RANGE,
+        "voxel_size_m": VOXEL_SIZE, "min_range_m": MIN_RANGE,
         "dense_scan": engine_figures(dense, args.repeats),
     }
     levels, convs = per_layer(FastLiDARNetBackbone(in_channels=4).eval(), dense, args.repeats)
