@@ -5,7 +5,6 @@ import pytest
 
 pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
 
-from lidarnav.cli import main  # noqa: E402
 from lidarnav.data.drive import OXTS_FIELDS, Drive  # noqa: E402
 from lidarnav.data.labels import LabelConfig, lookahead_labels  # noqa: E402
 from lidarnav.data.osm import read_osm  # noqa: E402

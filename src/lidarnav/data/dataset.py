@@ -39,7 +39,7 @@ from lidarnav.data.drive import MANEUVERS, BadFrameError, Drive, DriveError
 from lidarnav.data.labels import LabelConfig, derive_maneuvers, lookahead_labels
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
 from lidarnav.data.routemap import MapConfig, RouteMapper
-from lidarnav.sparse import SparseTensor, sparse_collate
+from lidarnav.sparse import sparse_collate
 
 log = logging.getLogger(__name__)
 

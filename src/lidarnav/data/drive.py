@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from lidarnav.files import write_atomic
+
 log = logging.getLogger(__name__)
 
 OXTS_FIELDS = (
@@ -289,12 +291,6 @@ class Drive:
 # ---------------------------------------------------------------------------- writing
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def _append_line(path: Path, line: str) -> None:
     # One small write per line: a kill leaves at most an unterminated tail, which readers ignore.
     with open(path, "a") as f:
@@ -329,7 +325,7 @@ class DriveWriter:
         for sub in (SCAN_DIR / "data", OXTS_DIR / "data"):
             (self.path / sub).mkdir(parents=True, exist_ok=True)
         if map_osm is not None:
-            _write_atomic(self.path / "map.osm", Path(map_osm).read_bytes())
+            write_atomic(self.path / "map.osm", Path(map_osm).read_bytes())
         if route_latlon is not None:
             self.write_route(route_latlon)
         self._count = 0
@@ -349,7 +345,7 @@ class DriveWriter:
         route = np.asarray(route_latlon, dtype=np.float64)
         if route.ndim != 2 or route.shape[1] != 2 or len(route) < 2 or not np.isfinite(route).all():
             raise ValueError(f"a route is [R >= 2, 2] finite (lat, lon), got shape {route.shape}")
-        _write_atomic(self.path / "route.json", json.dumps({"latlon": route.tolist()}).encode())
+        write_atomic(self.path / "route.json", json.dumps({"latlon": route.tolist()}).encode())
 
     def write_frame(
         self,
@@ -371,8 +367,8 @@ class DriveWriter:
             raise ValueError("give a maneuver for every frame of a drive or for none")
         self._with_maneuvers = maneuver is not None
         i = self._count
-        _write_atomic(self.path / SCAN_DIR / "data" / f"{i:010d}.bin", scan.tobytes())
-        _write_atomic(self.path / OXTS_DIR / "data" / f"{i:010d}.txt", (format_oxts(oxts) + "\n").encode())
+        write_atomic(self.path / SCAN_DIR / "data" / f"{i:010d}.bin", scan.tobytes())
+        write_atomic(self.path / OXTS_DIR / "data" / f"{i:010d}.txt", (format_oxts(oxts) + "\n").encode())
         if maneuver is not None:
             _append_line(self.path / "maneuvers.txt", maneuver)
         _append_line(self.path / OXTS_DIR / "timestamps.txt", format_timestamp(timestamp if oxts_timestamp is None else oxts_timestamp))

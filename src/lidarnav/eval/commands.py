@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,6 +21,7 @@ from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController, Town, episode_metrics, run_episode
 from lidarnav.eval.report import lane_table, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, suite_scenarios
+from lidarnav.files import write_json
 from lidarnav.sim.lidar import LidarConfig
 
 FUSIONS = ("none", "uniform", "evidential")
@@ -99,13 +99,6 @@ def evaluate(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions:
     return {"results": results, "towns": towns, "lidar_azimuth_steps": lidar.azimuth_steps}
 
 
-def _write_json(data: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(data)))
-    os.replace(tmp, path)
-
-
 def _drive(args: argparse.Namespace) -> int:
     scenarios = [s for f in args.failures
                  for s in suite_scenarios(args.suite, args.seeds, f == "every50m", args.lane_m)]
@@ -116,7 +109,7 @@ def _drive(args: argparse.Namespace) -> int:
             unique.append(s)
     data = evaluate(unique, args.checkpoint, args.fusion, args.expert, LidarConfig(azimuth_steps=args.azimuth_steps))
     if args.json:
-        _write_json(data, Path(args.json))
+        write_json(Path(args.json), _json_safe(data), indent=None)
     if args.report:
         print(f"report: {write_report(data, args.report)}")
     if any(r["suite"] == "lane" for r in data["results"]):
@@ -143,7 +136,7 @@ def _demo(args: argparse.Namespace) -> int:
     data = evaluate(scenarios, checkpoints, FUSIONS, expert=True)
     data["note"] = note + f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR failure every 50 m."
     print(lane_table(data["results"]))
-    _write_json(data, Path(args.out) / "results.json")
+    write_json(Path(args.out) / "results.json", _json_safe(data), indent=None)
     print(f"report: {write_report(data, args.out)}")
     return 0
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import os
 import platform
 import statistics
@@ -38,6 +37,7 @@ from tqdm import tqdm
 from lidarnav import sparse
 from lidarnav.data.drive import read_scan
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
+from lidarnav.files import write_json
 from lidarnav.models import Policy, PolicyConfig
 from lidarnav.models.pointnet import PointTransform
 
@@ -347,13 +347,6 @@ def format_report(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _write_json(path: Path, report: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, path)
-
-
 def _bench_command(args: argparse.Namespace) -> int:
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
@@ -369,7 +362,7 @@ def _bench_command(args: argparse.Namespace) -> int:
     report = run_bench(specs, args.scan, second, args.repeats, device, ablations=not args.no_ablations)
     print(format_report(report))
     if args.json:
-        _write_json(args.json, report)
+        write_json(args.json, report, indent=2)
         print(f"wrote {args.json}")
     return 0
 

@@ -37,6 +37,7 @@ from lidarnav.data.augment import AugmentConfig
 from lidarnav.data.dataset import PrepareConfig, SampleCache, collate
 from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
 from lidarnav.data.points import prepare_points
+from lidarnav.files import write_json
 from lidarnav.models.checkpoint import code_version, policy_record, read_checkpoint, save_checkpoint
 from lidarnav.models.evidential import epistemic_var, hybrid_loss, nig_nll
 from lidarnav.models.heads import PolicyOutput
@@ -144,12 +145,6 @@ def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
     """The policy a run trains: the config's kind, K and spacing of the cache's labels."""
     return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
                         spacing=prepare.labels.spacing, hidden=config.hidden)
-
-
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
 
 
 # ---------------------------------------------------------------------------- the trainer
@@ -327,7 +322,7 @@ class Trainer:
                         self.best_mae = metrics["val_mae_mean"]
                         save_checkpoint(self._record(epoch=self.epoch, metrics=metrics), self.out / BEST_FILE)
                     self.save()
-                    _write_json(self.out / HISTORY_FILE, self.history)
+                    write_json(self.out / HISTORY_FILE, self.history)
                     shown = {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)}
                     tqdm.write(f"epoch {self.epoch}: {shown}")
                 if ctx.world_size > 1:
@@ -354,7 +349,7 @@ def _train_command(args: argparse.Namespace) -> int:
         if ctx.is_main:
             out.mkdir(parents=True, exist_ok=True)
             notes = preset_notes(args.config) if args.config in PRESETS else {}
-            _write_json(out / CONFIG_FILE, {"config": config.to_dict(), "base": str(args.config),
+            write_json(out / CONFIG_FILE, {"config": config.to_dict(), "base": str(args.config),
                                             "overrides": list(args.overrides), "differs_from_paper": notes,
                                             "data": [str(p) for p in args.data], "val": [str(p) for p in args.val]})
         trainer = Trainer(config, args.data, args.val, out, ctx)
