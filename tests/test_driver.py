@@ -72,7 +72,7 @@ def test_right_turn_geometry_and_drivable_radius():
     assert path.curvature.min() < -0.05  # a right turn curves clockwise
 
 
-def test_expert_follows_a_straight_lane_with_human_wander():
+def test_expert_follows_a_straight_lane_with_an_inexact_hand():
     path = lane_path(_cross(), [1, 0, 2])
     log = _drive(path, seed=1)
     lateral = np.array([c.lateral for c, _ in log])[50:]
@@ -81,6 +81,21 @@ def test_expert_follows_a_straight_lane_with_human_wander():
     assert sum(c.maneuver == "lane_stable" for c, _ in log[50:]) / len(log[50:]) > 0.95
     again = _drive(path, seed=1)
     assert [c.curvature for c, _ in again] == [c.curvature for c, _ in log]
+
+
+def test_expert_log_holds_recoveries_towards_the_lane_centre():
+    # What a policy learns from the log: the curvature the car then drove, against where it was.
+    # The centring signal must be there (a wandering pursuit target left almost none).
+    path = lane_path(_cross(), [1, 0, 2])
+    log = _drive(path, seed=4)[50:]
+    lateral = np.array([c.lateral for c, _ in log])
+    heading = np.array([st.yaw for _, st in log])  # the lane runs due east
+    driven = np.array([st.curvature for _, st in log])
+    ahead = 5  # frames: the command reaches the wheels with latency and a steering-rate limit
+    design = np.stack([lateral[:-ahead], heading[:-ahead], np.ones(len(log) - ahead)], axis=1)
+    (k_offset, k_heading, _), *_ = np.linalg.lstsq(design, driven[ahead:], rcond=None)
+    assert k_offset < -0.005  # 1/m of curvature per m off the centre: steers back
+    assert k_heading < -0.1
 
 
 def test_expert_slows_for_and_labels_a_left_turn():

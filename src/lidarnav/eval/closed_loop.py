@@ -79,11 +79,11 @@ class PolicyController:
 
 
 class ExpertReference:
-    """The reference row: the simulator's expert (pure pursuit on the true pose, no wander)."""
+    """The reference row: the simulator's expert (pure pursuit on the true pose, exact steering)."""
 
     label = "expert (reference: true pose, not learned)"
 
-    def __init__(self, params: DriverParams = DriverParams(wander_std=0.0)) -> None:
+    def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0)) -> None:
         self.params = params
         self.driver: ExpertDriver | None = None
 

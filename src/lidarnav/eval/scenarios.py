@@ -135,7 +135,7 @@ def recovery_scenarios(seeds: int, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[S
 
 
 def intersection_scenarios(seeds: int, failures: bool = False) -> Iterator[Scenario]:
-    """The junction tour of the test track, once per seed (sensor noise and wander differ)."""
+    """The junction tour of the test track, once per seed (sensor noise differs)."""
     loop = LoopConfig(faults=FaultConfig() if failures else None)
     for seed in range(seeds):
         yield Scenario("intersections", f"intersections-seed{seed}", "track", seed, loop, distance_m=math.inf)

@@ -4,9 +4,13 @@ A route is a walk over `RoadNetwork.graph()` nodes. `lane_path` turns it into th
 expert drives: each road's centre line shifted right to the middle of the right lane (two-way
 roads; one-way roads are driven on their centre), joined at each junction by a smooth cubic
 Hermite curve between points `corner_m` back and ahead of it, so turns have a radius a car can
-drive. The expert is a pure-pursuit controller whose target wanders sideways as an
-Ornstein-Uhlenbeck process (a human does not hold the centre exactly) and whose speed follows a
-profile that slows for the path's curvature (lateral-acceleration limit, braking ahead).
+drive. The expert is a pure-pursuit controller aiming at the lane centre whose steering carries
+an Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre
+and the expert steers it back, so the logged curvature holds the recoveries a policy must learn.
+(A disturbance of the pursuit *target* instead would make the car follow an unobservable offset
+path: its labels carry almost no centring signal, and a policy trained on them ignores lateral
+offset.) The speed follows a profile that slows for the path's curvature (lateral-acceleration
+limit, braking ahead).
 
 Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
 before to `turn_after` m after a junction where the route turns by more than `turn_angle`;
@@ -232,7 +236,7 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
 
 @dataclass(frozen=True)
 class DriverParams:
-    """Pure pursuit, speed profile, wander and labelling knobs (m, s, m/s, rad)."""
+    """Pure pursuit, speed profile, steering disturbance and labelling knobs (m, s, m/s, rad)."""
 
     cruise_speed: float = 10.0
     lat_accel: float = 1.8
@@ -240,8 +244,8 @@ class DriverParams:
     lookahead_time: float = 0.8
     min_lookahead: float = 4.0
     max_lookahead: float = 12.0
-    wander_std: float = 0.3  # of the pursuit target (m)
-    wander_tau: float = 4.0
+    steer_noise_std: float = 0.012  # of the executed curvature (1/m): 0.2 m lateral std
+    steer_noise_tau: float = 0.5
     dt: float = 0.1
     turn_angle: float = math.radians(30.0)
     turn_before: float = 15.0
@@ -262,11 +266,11 @@ class Command:
 
 
 class ExpertDriver:
-    """Pure pursuit along a LanePath with lateral wander; `act(state)` once per frame."""
+    """Pure pursuit along a LanePath with a steering disturbance; `act(state)` once per frame."""
 
     def __init__(self, path: LanePath, rng: np.random.Generator, params: DriverParams = DriverParams()) -> None:
         self.path, self.rng, self.params = path, rng, params
-        self.wander = 0.0
+        self.steer_noise = 0.0
         self.s = 0.0
         self.speed_profile = self._speed_profile()
         turn = np.zeros(len(path.s), dtype=bool)
@@ -292,15 +296,14 @@ class ExpertDriver:
         p = self.params
         s, lateral, heading = self.path.project(state.x, state.y, self.s)
         self.s = max(self.s, s)
-        keep = math.exp(-p.dt / p.wander_tau)
-        self.wander = keep * self.wander + p.wander_std * math.sqrt(1 - keep * keep) * self.rng.normal()
+        keep = math.exp(-p.dt / p.steer_noise_tau)
+        self.steer_noise = keep * self.steer_noise + p.steer_noise_std * math.sqrt(1 - keep * keep) * self.rng.normal()
         look = min(max(p.lookahead_time * state.speed, p.min_lookahead), p.max_lookahead)
-        target, th = self.path.at(self.s + look)
-        target = target + self.wander * np.array([-math.sin(th), math.cos(th)])
+        target, _ = self.path.at(self.s + look)
         dx, dy = target[0] - state.x, target[1] - state.y
         c, n = math.cos(state.yaw), math.sin(state.yaw)
         fwd, left = c * dx + n * dy, -n * dx + c * dy
-        kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6)
+        kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6) + self.steer_noise
         # speed: the profile a little ahead, to cover the actuation latency
         i = min(int(np.searchsorted(self.path.s, self.s + state.speed * 0.5)), len(self.path.s) - 1)
         heading_err = abs(math.remainder(state.yaw - heading, 2 * math.pi))
