@@ -132,6 +132,18 @@ def test_random_route_never_turns_back_and_is_drivable():
     assert {"lane_stable", "turn"} <= labels
 
 
+def test_lane_stable_route_goes_straight_through_junctions():
+    g = _grid()  # a 4 x 4 lattice: straight on, a walk can only run along one row or column
+    for seed in range(6):
+        route = random_route(g, np.random.default_rng(seed), 1500.0, max_turn=math.radians(30.0))
+        xy = np.array([[g.nodes[n]["x"], g.nodes[n]["y"]] for n in route])
+        assert len(route) >= 2
+        assert np.ptp(xy[:, 0]) < 1e-6 or np.ptp(xy[:, 1]) < 1e-6  # one straight line
+        assert all(a != c for a, c in zip(route[:-2], route[2:]))
+        path = lane_path(g, route)
+        assert all(j.turn == pytest.approx(0.0, abs=1e-6) for j in path.junctions)
+
+
 def test_bad_routes_raise():
     g = _cross()
     with pytest.raises(ValueError):

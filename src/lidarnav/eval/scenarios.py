@@ -1,7 +1,9 @@
 """The evaluation suites: lane-stable driving, recovery from near-crash rotations, intersections.
 
-  lane           random routes on held-out test towns (seed i drives test town i % towns),
-                 `lane_m` metres each, with or without a LiDAR failure every 50 m;
+  lane           lane-stable routes on held-out test towns (seed i drives test town i % towns),
+                 straight through every junction (a LiDAR-only policy cannot know where a
+                 route turns; turns are the intersections suite's), `lane_m` metres each
+                 where the town has a road that long, with or without a LiDAR failure every 50 m;
   recovery       start on the lane centre of a straight stretch, rotated clockwise (-) or
                  counter-clockwise (+) by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The
                  heading rule would fire at once (the start is beyond pi/10 by construction), so
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
 from lidarnav.sim.driver import DriverParams, LanePath, lane_path, random_route
 from lidarnav.sim.faults import FaultConfig
@@ -70,8 +73,29 @@ class Scenario:
             starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
             return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
         length = self.distance_m if self.distance_m is not None else 200.0
+        if self.suite == "lane":
+            return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
         path = lane_path(graph, random_route(graph, rng, length + 100.0))
         return [(path, straightest_start(path, 60.0) if self.straight_start else 0.0)]
+
+
+def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: int = 64) -> LanePath:
+    """A route that goes through junctions without turning (at most metrics.TURN_ANGLE), so that
+    it asks for lane keeping only: the first of `tries` random walks at least `length_m` m
+    long, else the longest of them."""
+    best = None
+    for _ in range(tries):
+        nodes = random_route(graph, rng, length_m, max_turn=metrics.TURN_ANGLE)
+        if len(nodes) < 2:
+            continue
+        path = lane_path(graph, nodes)
+        if best is None or path.length > best.length:
+            best = path
+        if best.length >= length_m:
+            break
+    if best is None:
+        raise ValueError("the road graph has no road to drive straight along")
+    return best
 
 
 def straightest_start(path: LanePath, ahead: float) -> float:

@@ -162,10 +162,7 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     edges = [_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
     lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in edges]
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
-    turns = []
-    for a, b in zip(edges[:-1], edges[1:]):
-        din, dout = _direction(a["geometry"], True), _direction(b["geometry"], False)
-        turns.append(math.atan2(din[0] * dout[1] - din[1] * dout[0], float(din @ dout)))
+    turns = [junction_turn(graph, u, v, w) for u, v, w in zip(nodes[:-2], nodes[1:-1], nodes[2:])]
     cut = [corner_m * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t in turns]
     pieces, centre, junctions, s_at = [], [], [], 0.0
     for i, lane in enumerate(lanes):
@@ -204,11 +201,21 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     return path
 
 
-def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None) -> list[int]:
+def junction_turn(graph, u: int, v: int, w: int) -> float:
+    """The turn (rad, left +) of a route u -> v -> w at node v, from the roads' end directions."""
+    din = _direction(_edge(graph, u, v)["geometry"], True)
+    dout = _direction(_edge(graph, v, w)["geometry"], False)
+    return math.atan2(din[0] * dout[1] - din[1] * dout[0], float(din @ dout))
+
+
+def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None,
+                 max_turn: float | None = None) -> list[int]:
     """A random walk over the graph's nodes of at least length_m metres, never turning back.
 
     Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
-    than the one just driven always exists; on a one-way trap the walk ends early.
+    than the one just driven always exists; on a one-way trap the walk ends early. With
+    `max_turn` (rad) it only goes on where a junction turns by at most that (a lane-stable
+    route: through junctions, never a left or right), and ends where it cannot.
     """
     import networkx as nx
 
@@ -225,6 +232,8 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
     route, total, prev = [node], 0.0, None
     while total < length_m:
         options = sorted(v for v in graph.successors(node) if v in allowed and v not in (prev, node))
+        if max_turn is not None and prev is not None:
+            options = [v for v in options if abs(junction_turn(graph, prev, node, v)) <= max_turn]
         if not options:
             break
         nxt = options[int(rng.integers(len(options)))]
