@@ -121,6 +121,12 @@ def test_route_map_follows_the_gps_fix(tmp_path):
     assert image.shape == (64, 64) and image.max() == 1.0
     assert image[:20, 31:33].mean() == 1.0  # the route runs straight ahead
     assert image[-8:].max() == 0.0  # drawn from 20 m behind the car only (the map covers 40 m back)
+    blind = StandIn(uses_map=True)
+    Runtime(blind, prepare=PREP, show_route=False).step(
+        _scan(rng), Odometry(0.0, 10.0, 0.0), GpsFix(float(lat), float(lon), 0.0), route)
+    roads, no_route = blind.seen[-1][1][0].numpy()
+    assert no_route.max() == 0.0 and roads.max() == 1.0  # roads drawn, the route left out
+    assert np.array_equal(roads, policy.seen[-1][1][0, 0].numpy())
     rt.step(_scan(rng), Odometry(0.3, 10.0, 0.0), None, route)  # GPS lost: a black map
     assert policy.seen[-1][1].max() == 0.0
     with pytest.raises(ValueError, match="route"):

@@ -26,7 +26,7 @@ import torch
 
 from lidarnav.data.dataset import PrepareConfig
 from lidarnav.data.points import prepare_points
-from lidarnav.data.routemap import RouteMapper, match_to_route
+from lidarnav.data.routemap import ROUTE_CHANNEL, RouteMapper, match_to_route
 from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
 from lidarnav.deploy.odometry import OdometryEKF
 from lidarnav.models import checkpoint
@@ -112,18 +112,21 @@ class Runtime:
     fusion: "none" (instantaneous control), "uniform" or "evidential"; prepare: the
     PrepareConfig of the training cache (voxel size, range filter, K and spacing, map image;
     default: the checkpoint's, else PrepareConfig()); variance: which NIG variance weights the
-    fusion. K and the spacing come from the policy's config when it has one.
+    fusion; show_route=False blanks the route channel of the map (roads only: a navigation
+    model asked to drive with no route, as in training's route dropout). K and the spacing come
+    from the policy's config when it has one.
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
-                 odometry: OdometryEKF | None = None) -> None:
+                 odometry: OdometryEKF | None = None, show_route: bool = True) -> None:
         if isinstance(policy, (str, os.PathLike)):
             policy, stored = load_policy(policy)
             prepare = prepare or stored
         self.prepare = prepare = prepare or PrepareConfig()
         self.policy = policy.eval()
         self.uses_map = bool(getattr(policy, "uses_map", False))
+        self.show_route = show_route
         config = getattr(policy, "config", None)
         k = getattr(config, "k", prepare.labels.k)
         spacing = getattr(config, "spacing", prepare.labels.spacing)
@@ -156,6 +159,8 @@ class Runtime:
         else:
             progress = self._track.advance(route.fixes(gps.lat, gps.lon)[()])
             image = route.render_frame(gps.lat, gps.lon, gps.heading, progress)
+            if not self.show_route:
+                image[ROUTE_CHANNEL] = 0
         return torch.from_numpy(image)[None].to(torch.float32) / 255.0, progress
 
     @torch.no_grad()

@@ -68,17 +68,25 @@ def _json_safe(obj):
 
 
 def evaluate(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
-             expert: bool, lidar: LidarConfig = LidarConfig(), progress: bool = True) -> dict:
-    """Run the scenarios with each checkpoint x fusion (and the expert reference); results and towns."""
+             expert: bool, lidar: LidarConfig = LidarConfig(), progress: bool = True,
+             without_route: bool = False) -> dict:
+    """Run the scenarios with each checkpoint x fusion (and the expert reference); results and towns.
+
+    without_route: also drive each map-taking checkpoint with the route left off its map.
+    """
     policies = []
     for ckpt in checkpoints:
         policy, prepare = load_policy(ckpt)
+        routes = (True, False) if without_route and policy.uses_map else (True,)
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            policies.append((f"{Path(ckpt).stem} / {fusion}", fusion, policy, prepare))
-    controllers = [(lambda p=p, f=f, prep=prep, lab=lab: PolicyController(Runtime(p, f, prep), lab), f)
-                   for lab, f, p, prep in policies]
+            for show in routes:
+                name = Path(ckpt).stem + ("" if show else " (no route)")
+                policies.append((f"{name} / {fusion}", fusion, policy, prepare, show))
+    controllers = [(lambda p=p, f=f, prep=prep, lab=lab, show=show:
+                    PolicyController(Runtime(p, f, prep, show_route=show), lab), f)
+                   for lab, f, p, prep, show in policies]
     if expert:
         controllers.append((ExpertReference, "n/a"))
     if not controllers:
@@ -107,7 +115,8 @@ def _drive(args: argparse.Namespace) -> int:
         if s.name not in seen:
             seen.add(s.name)
             unique.append(s)
-    data = evaluate(unique, args.checkpoint, args.fusion, args.expert, LidarConfig(azimuth_steps=args.azimuth_steps))
+    data = evaluate(unique, args.checkpoint, args.fusion, args.expert, LidarConfig(azimuth_steps=args.azimuth_steps),
+                    without_route=args.without_route)
     if args.json:
         write_json(Path(args.json), _json_safe(data), indent=None)
     if args.report:
@@ -147,6 +156,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
                    help="policy checkpoint (repeat for several models)")
     p.add_argument("--expert", action="store_true", help="add the expert reference row (true pose, not learned)")
+    p.add_argument("--without-route", action="store_true",
+                   help="also drive each navigation (map) checkpoint with no route on its map")
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
