@@ -31,6 +31,7 @@ def main() -> int:
     from lidarnav.deploy import Runtime
     from lidarnav.eval.closed_loop import ExpertReference, PolicyController, episode_metrics, run_episode, Town
     from lidarnav.eval.scenarios import lane_scenarios
+    from lidarnav.files import write_json
     from lidarnav.models import Policy, PolicyConfig
 
     sc = next(lane_scenarios(1, True, args.metres))
@@ -49,10 +50,7 @@ def main() -> int:
                          "step_latency_ms_p90": float(np.percentile(ep.latency, 90) * 1000)}
             print(name, json.dumps(out[name]))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(args.json.name + ".tmp")
-        tmp.write_text(json.dumps(out, indent=1))
-        os.replace(tmp, args.json)
+        write_json(args.json, out)
     return 0
 
 

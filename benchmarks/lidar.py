@@ -28,6 +28,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from lidarnav.data.osm import read_osm
+    from lidarnav.files import write_json
     from lidarnav.sim import town
     from lidarnav.sim.lidar import LidarConfig, LidarSensor
     from lidarnav.sim.world import build_world
@@ -80,10 +81,7 @@ def main() -> int:
     }
     print(json.dumps(res, indent=2))
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(args.json.name + ".tmp")
-        tmp.write_text(json.dumps(res, indent=2) + "\n")
-        os.replace(tmp, args.json)
+        write_json(args.json, res, indent=2)
     return 0
 
 

@@ -11,7 +11,6 @@ forward + backward; the same stack in spconv side by side when it is installed. 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -23,6 +22,7 @@ import torch
 
 from lidarnav import sparse
 from lidarnav.data.drive import read_scan
+from lidarnav.files import write_json
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, filter_points
 from lidarnav.models.fastlidarnet import FastLiDARNetBackbone
 
@@ -224,10 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     if "raw_scans" in report:
         print(f"  kitti_raw_scans: median forward {report['raw_scans']['median_forward_ms']:.1f} ms over {len(report['raw_scans']['scans'])} scans")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_suffix(".tmp")
-        tmp.write_text(json.dumps(report, indent=2))
-        tmp.replace(args.json)
+        write_json(args.json, report, indent=2)
         print(f"wrote {args.json}")
     return 0
 

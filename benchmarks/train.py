@@ -13,7 +13,6 @@ data loading is not included (benchmarks/loader.py measures it).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -42,6 +41,7 @@ def main() -> int:
 
     from lidarnav.data.drive import Drive
     from lidarnav.data.points import prepare_points
+    from lidarnav.files import write_json
     from lidarnav.models.policy import Policy, PolicyConfig
     from lidarnav.sparse import sparse_collate
     from lidarnav.train.config import preset
@@ -85,10 +85,7 @@ def main() -> int:
               "machine": platform.machine(), "python": platform.python_version(), "torch": torch.__version__,
               "results": results}
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.tmp")
-        tmp.write_text(json.dumps(report, indent=1))
-        os.replace(tmp, args.json)
+        write_json(args.json, report)
     return 0
 
 

@@ -20,6 +20,20 @@ def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
     return path
 
 
+def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
+    """A matplotlib figure as an image at `path` (format from its suffix), atomically; closes it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
 def write_json(path: str | os.PathLike, obj, indent: int | None = 1) -> Path:
     """`obj` as JSON at `path`, atomically."""
     return write_atomic(path, json.dumps(obj, indent=indent) + "\n")

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarnav.eval import metrics
+from lidarnav.files import save_figure, write_atomic
 
 
 def _fmt(values, digits: int = 2) -> str:
@@ -86,16 +87,6 @@ def intersection_tables(results: list[dict]) -> str:
     return "\n\n".join(out)
 
 
-def _save(fig, out: Path) -> Path:
-    import matplotlib.pyplot as plt
-
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
-
-
 def plot_trajectory(record: dict, roads: list, out: Path) -> Path:
     """The driven path on the town's roads, coloured by the commanded curvature; interventions as crosses."""
     import matplotlib
@@ -125,7 +116,7 @@ def plot_trajectory(record: dict, roads: list, out: Path) -> Path:
     ax.set_title(f"{record['controller']}, failures {record['failures']}: {record['scenario']}", fontsize=9)
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_uncertainty(record: dict, out: Path) -> Path:
@@ -153,7 +144,7 @@ def plot_uncertainty(record: dict, out: Path) -> Path:
     a2.set_xlabel("travelled distance (m); shaded: LiDAR failure")
     a2.legend(fontsize=8)
     a1.set_title(f"{record['controller']}: {record['scenario']}", fontsize=9)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def write_report(data: dict, out: str | os.PathLike) -> Path:
@@ -186,8 +177,4 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
         plot_uncertainty(r, out / f"{name}-uncertainty.png")
         parts += [f"### {r['controller']}, failures {r['failures']} ({r['scenario']})", "",
                   f"![trajectory]({name}-trajectory.png)", "", f"![uncertainty]({name}-uncertainty.png)", ""]
-    md = out / "README.md"
-    tmp = md.with_name("README.md.tmp")
-    tmp.write_text("\n".join(parts))
-    os.replace(tmp, md)
-    return md
+    return write_atomic(out / "README.md", "\n".join(parts))

@@ -164,7 +164,7 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
     turns = [junction_turn(graph, u, v, w) for u, v, w in zip(nodes[:-2], nodes[1:-1], nodes[2:])]
     cut = [corner_m * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t in turns]
-    pieces, centre, junctions, s_at = [], [], [], 0.0
+    pieces, centre, junctions = [], [], []
     for i, lane in enumerate(lanes):
         start = min(cut[i - 1], 0.4 * lengths[i]) if i > 0 else 0.0
         end = lengths[i] - (min(cut[i], 0.4 * lengths[i]) if i < len(turns) else 0.0)

@@ -27,6 +27,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from lidarnav.data.osm import RoadNetwork, Road, read_osm
+from lidarnav.files import save_figure
 
 
 class Material(IntEnum):
@@ -627,9 +628,4 @@ def plot_topdown(world: World, path_xy: np.ndarray | None = None, out: str | os.
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    out = Path(out)
-    tmp = out.with_name(out.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
-    os.replace(tmp, out)
-    return out
+    return save_figure(fig, out, dpi)
