@@ -119,3 +119,19 @@ def test_junction_tour_passes_every_junction(town):
     junctions = {n for n, d in degree.items() if d >= 3}
     assert junctions <= set(tour[1:-1]) | {tour[0]}
     assert all(b != a2 for a2, b in zip(tour[:-2], tour[2:]))  # never turns back
+
+
+def test_recovery_trial_of_the_reference_is_scored_and_plotted(town, path, tmp_path):
+    from lidarnav.eval.scenarios import RECOVERY_CONFIG, straightest_start
+
+    rotation = math.radians(10.0)
+    ep = run_episode(town, path, ExpertReference(), seed=0, config=RECOVERY_CONFIG,
+                     start_s=straightest_start(path, 60.0), rotation=rotation, duration_s=8.0)
+    assert ep.heading_error[0] == pytest.approx(rotation, abs=1e-6)
+    sc = Scenario("recovery", "recovery-ccw-10deg-seed0", "tiny", 0, RECOVERY_CONFIG,
+                  duration_s=8.0, rotation=rotation, straight_start=True)
+    rec = episode_record(sc, ep, "n/a")
+    assert rec["direction"] == "ccw" and rec["angle_deg"] == 10.0
+    assert rec["recovery"]["success"] and 0.0 < rec["recovery"]["time_s"] < 6.0
+    md = write_report({"results": [rec], "towns": {"tiny": []}}, tmp_path / "report")
+    assert "## Recovery" in md.read_text() and (tmp_path / "report" / "recovery-00.png").exists()

@@ -147,6 +147,36 @@ def plot_uncertainty(record: dict, out: Path) -> Path:
     return save_figure(fig, out)
 
 
+def plot_recovery(records: list[dict], out: Path) -> Path:
+    """Lateral offset and heading error over time of one controller's recovery trials, one line
+    each (solid: recovered, dashed: not), the stable band shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    colours = plt.get_cmap("viridis")
+    angles = sorted({r["angle_deg"] for r in records})
+    for r in records:
+        tr = r["trace"]
+        t = np.asarray(tr["t"]) - tr["t"][0]
+        style = dict(color=colours(angles.index(r["angle_deg"]) / max(len(angles) - 1, 1)),
+                     ls="-" if r["recovery"]["success"] else "--", lw=1)
+        a1.plot(t, tr["offset"], **style)
+        a2.plot(t, np.degrees(tr["heading_error"]), **style)
+    a1.axhspan(-metrics.STABLE_OFFSET, metrics.STABLE_OFFSET, color="#d9f0d3", lw=0)
+    a2.axhspan(-np.degrees(metrics.STABLE_HEADING), np.degrees(metrics.STABLE_HEADING), color="#d9f0d3", lw=0)
+    for a in angles:
+        a1.plot([], [], color=colours(angles.index(a) / max(len(angles) - 1, 1)), label=f"{a:g} deg")
+    a1.legend(fontsize=8, title="start rotation", title_fontsize=8)
+    a1.set_ylabel("lateral offset (m, left +)")
+    a2.set_ylabel("heading error (deg)")
+    a2.set_xlabel("time (s); dashed: not recovered; shaded: stable band")
+    a1.set_title(f"recovery: {records[0]['controller']}", fontsize=9)
+    return save_figure(fig, out)
+
+
 def write_report(data: dict, out: str | os.PathLike) -> Path:
     """Write README.md and the plots for drive results into folder `out`; returns the markdown path."""
     out = Path(out)
@@ -160,6 +190,10 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
         parts += ["## Lane-stable", "", lane_table(results), ""]
     if "recovery" in suites:
         parts += ["## Recovery", "", recovery_table(results), ""]
+        for i, (ctrl, group) in enumerate(sorted(_groups(results, "recovery", ("controller",)).items())):
+            name = f"recovery-{i:02d}.png"
+            plot_recovery(group, out / name)
+            parts += [f"![recovery of {ctrl[0]}]({name})", ""]
     if "intersections" in suites:
         parts += ["## Intersections", "", intersection_tables(results), ""]
     sim = sum(r["metrics"]["duration_s"] for r in results)
