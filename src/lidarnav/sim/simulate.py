@@ -119,7 +119,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
 
 def _run(args: argparse.Namespace) -> int:
-    s = simulate_drive(args.town, args.out, args.km, args.seed)
+    s = simulate_drive(args.town, args.out, args.km, args.seed,
+                       driver_params=DriverParams(steer_noise_std=args.steer_noise))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
@@ -132,4 +133,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--km", type=float, required=True, help="kilometres to drive")
     p.add_argument("--out", required=True, help="drive folder to create")
     p.add_argument("--seed", type=int, default=0, help="world details, route, driver and sensor noise")
+    p.add_argument("--steer-noise", type=float, default=DriverParams.steer_noise_std, metavar="STD",
+                   help="the driver's steering disturbance, 1/m of curvature (default %(default)s): "
+                        "how far the car strays from the lane centre and is steered back")
     p.set_defaults(func=_run)
