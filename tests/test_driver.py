@@ -144,6 +144,29 @@ def test_lane_stable_route_goes_straight_through_junctions():
         assert all(j.turn == pytest.approx(0.0, abs=1e-6) for j in path.junctions)
 
 
+def test_lane_stable_route_ends_at_a_fork():
+    # a road east (1 -> 0) that forks at node 0 into two roads 15 deg left and right of straight on
+    t = np.linspace(0, 100, 11)[:, None]
+    west = np.hstack([-t[::-1], 0 * t])
+    arm = lambda a: t * np.array([[math.cos(a), math.sin(a)]])
+    roads = [_road(1, [1] + [100 + i for i in range(9)] + [0], west),
+             _road(2, [0] + [200 + i for i in range(9)] + [2], arm(math.radians(15))),
+             _road(3, [0] + [300 + i for i in range(9)] + [3], arm(math.radians(-15))),
+             _road(4, [2, 3], np.vstack([arm(math.radians(15))[-1], arm(math.radians(-15))[-1]])),
+             _road(5, [1, 2], np.vstack([west[0], arm(math.radians(15))[-1]]))]
+    g = RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
+    # (road 4 joins the arms and road 5 closes the loop back to 1: walks stay in the 2-core)
+    def ends_at_the_fork(route):
+        at = [i for i in range(len(route) - 1) if route[i:i + 2] == [1, 0]]
+        return all(i + 2 == len(route) for i in at), bool(at)
+
+    plain = [ends_at_the_fork(random_route(g, np.random.default_rng(s), 500.0, start=1)) for s in range(8)]
+    assert not all(ok for ok, _ in plain)  # a plain walk takes one of the arms
+    stable = [ends_at_the_fork(random_route(g, np.random.default_rng(s), 500.0, start=1, max_turn=math.radians(30.0)))
+              for s in range(8)]
+    assert all(ok for ok, _ in stable) and any(seen for _, seen in stable)
+
+
 def test_bad_routes_raise():
     g = _cross()
     with pytest.raises(ValueError):

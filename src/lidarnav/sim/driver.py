@@ -214,8 +214,9 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
 
     Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
     than the one just driven always exists; on a one-way trap the walk ends early. With
-    `max_turn` (rad) it only goes on where a junction turns by at most that (a lane-stable
-    route: through junctions, never a left or right), and ends where it cannot.
+    `max_turn` (rad) it goes on only where exactly one road turns by at most that, and ends
+    elsewhere: a lane-stable route, straight through junctions, never a left, a right or a fork
+    (where a policy without a route could not know the way).
     """
     import networkx as nx
 
@@ -234,6 +235,8 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
         options = sorted(v for v in graph.successors(node) if v in allowed and v not in (prev, node))
         if max_turn is not None and prev is not None:
             options = [v for v in options if abs(junction_turn(graph, prev, node, v)) <= max_turn]
+            if len(options) > 1:
+                break
         if not options:
             break
         nxt = options[int(rng.integers(len(options)))]
