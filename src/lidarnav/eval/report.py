@@ -53,18 +53,21 @@ def lane_table(results: list[dict]) -> str:
 
 
 def recovery_table(results: list[dict]) -> str:
-    """Recovery success per controller and direction; spread over seeds."""
+    """Recovery success per controller and direction, overall and per start angle; spread over seeds."""
+    groups = _groups(results, "recovery", ("controller", "direction"))
+    angles = sorted({g["angle_deg"] for group in groups.values() for g in group})
     rows = []
-    for (ctrl, direction), group in sorted(_groups(results, "recovery", ("controller", "direction")).items()):
+    for (ctrl, direction), group in sorted(groups.items()):
         by_seed: dict[int, list[bool]] = defaultdict(list)
         for g in group:
             by_seed[g["seed"]].append(g["recovery"]["success"])
         rows.append([ctrl, direction, str(len(group)),
                      f"{np.mean([g['recovery']['success'] for g in group]):.2f}",
                      _fmt([float(np.mean(v)) for v in by_seed.values()]),
-                     _fmt([g["recovery"]["time_s"] for g in group], 1)])
+                     _fmt([g["recovery"]["time_s"] for g in group], 1)]
+                    + [_rate([g["recovery"]["success"] for g in group if g["angle_deg"] == a]) for a in angles])
     return _table(["controller", "direction", "trials", "success rate", "per-seed rate",
-                   "time to stable (s)"], rows)
+                   "time to stable (s)"] + [f"{a:g} deg" for a in angles], rows)
 
 
 def _rate(successes: list[bool]) -> str:
