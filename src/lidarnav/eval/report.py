@@ -159,19 +159,19 @@ def plot_recovery(records: list[dict], out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
-    colours = plt.get_cmap("viridis")
     angles = sorted({r["angle_deg"] for r in records})
+    cmap = plt.get_cmap("viridis")
+    colour = {a: cmap(i / max(len(angles) - 1, 1)) for i, a in enumerate(angles)}
     for r in records:
         tr = r["trace"]
         t = np.asarray(tr["t"]) - tr["t"][0]
-        style = dict(color=colours(angles.index(r["angle_deg"]) / max(len(angles) - 1, 1)),
-                     ls="-" if r["recovery"]["success"] else "--", lw=1)
+        style = dict(color=colour[r["angle_deg"]], ls="-" if r["recovery"]["success"] else "--", lw=1)
         a1.plot(t, tr["offset"], **style)
         a2.plot(t, np.degrees(tr["heading_error"]), **style)
     a1.axhspan(-metrics.STABLE_OFFSET, metrics.STABLE_OFFSET, color="#d9f0d3", lw=0)
     a2.axhspan(-np.degrees(metrics.STABLE_HEADING), np.degrees(metrics.STABLE_HEADING), color="#d9f0d3", lw=0)
     for a in angles:
-        a1.plot([], [], color=colours(angles.index(a) / max(len(angles) - 1, 1)), label=f"{a:g} deg")
+        a1.plot([], [], color=colour[a], label=f"{a:g} deg")
     a1.legend(fontsize=8, title="start rotation", title_fontsize=8)
     a1.set_ylabel("lateral offset (m, left +)")
     a2.set_ylabel("heading error (deg)")

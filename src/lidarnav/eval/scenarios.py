@@ -73,7 +73,7 @@ class Scenario:
             starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
             return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
         length = self.distance_m if self.distance_m is not None else 200.0
-        if self.suite == "lane":
+        if self.suite == "lane":  # run_episode stops max_lookahead (12 m) short of the path's end
             return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
         path = lane_path(graph, random_route(graph, rng, length + 100.0))
         return [(path, straightest_start(path, 60.0) if self.straight_start else 0.0)]

@@ -162,7 +162,7 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     edges = [_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
     lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in edges]
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
-    turns = [junction_turn(graph, u, v, w) for u, v, w in zip(nodes[:-2], nodes[1:-1], nodes[2:])]
+    turns = [_turn(a, b) for a, b in zip(edges[:-1], edges[1:])]
     cut = [corner_m * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t in turns]
     pieces, centre, junctions = [], [], []
     for i, lane in enumerate(lanes):
@@ -201,11 +201,15 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     return path
 
 
-def junction_turn(graph, u: int, v: int, w: int) -> float:
-    """The turn (rad, left +) of a route u -> v -> w at node v, from the roads' end directions."""
-    din = _direction(_edge(graph, u, v)["geometry"], True)
-    dout = _direction(_edge(graph, v, w)["geometry"], False)
+def _turn(into: dict, out_of: dict) -> float:
+    """The turn (rad, left +) from road `into` onto road `out_of`, from their end directions."""
+    din, dout = _direction(into["geometry"], True), _direction(out_of["geometry"], False)
     return math.atan2(din[0] * dout[1] - din[1] * dout[0], float(din @ dout))
+
+
+def junction_turn(graph, u: int, v: int, w: int) -> float:
+    """The turn (rad, left +) of a route u -> v -> w at node v."""
+    return _turn(_edge(graph, u, v), _edge(graph, v, w))
 
 
 def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None,

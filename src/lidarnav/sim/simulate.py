@@ -65,8 +65,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
 
     The drive ends early when the route does (a one-way trap in a real map); the summary says
-    how far it went. `seed` fixes the world details, the route, the driver's steering disturbance and all
-    sensor noise: the same arguments give the same bits.
+    how far it went. `seed` fixes the world details, the route, the driver's steering disturbance
+    and all sensor noise: the same arguments give the same bits.
     """
     from tqdm import tqdm
 
