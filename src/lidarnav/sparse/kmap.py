@@ -175,10 +175,12 @@ def lookup(sorted_keys: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
 def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> KernelMap:
     """Map of a submanifold conv over sites with sorted unique `keys`: output p reads input p + o.
 
-    Offsets o and -o have mirrored pairs, so only half the kernel is searched. Offsets sharing
-    (ox, oy) form a column of consecutive keys (z is the fastest digit), so one searchsorted per
-    column finds the window where all of its z offsets can only be, and a few gathers of that
-    window resolve them: 4 searches for a 3x3x3 kernel instead of 26.
+    Offsets o and -o have mirrored pairs, so only half the kernel is searched: the columns
+    (ox, oy) > (0, 0) and, in a site's own column, the offsets above it. Offsets sharing (ox, oy)
+    are consecutive keys (z is the fastest digit), so one search per column finds the window of
+    2r + 1 slots where all of its z offsets can only be, and one pass per slot checks every column
+    and z offset at once: a 3x3x3 kernel costs one search of 4n keys and a dozen element-wise
+    passes, whatever the number of sites.
     """
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
@@ -193,53 +195,44 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
     rows = torch.arange(n, device=dev)
     in_idx[centre] = rows
     out_idx[centre] = rows
-    if n == 0:
-        return KernelMap(0, 0, volume, in_idx, out_idx, identity=centre)
+    if n == 0 or r == 0:
+        return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
 
-    def index(ax: int, ay: int, az: int) -> int:
-        return (ax * k + ay) * k + az
-
+    reach = r * dilation
+    oz = torch.tensor([(iz - r) * dilation for iz in range(k)], dtype=keys.dtype, device=dev)
+    columns = [(ax, ay) for ax, ay in itertools.product(range(k), repeat=2) if (ax - r, ay - r) > (0, 0)]
+    shift = torch.tensor([packer.delta(((ax - r) * dilation, (ay - r) * dilation, 0)) for ax, ay in columns],
+                         dtype=keys.dtype, device=dev)
     # int32 rows through the search (half the memory traffic); the map keeps int64
+    base = keys + shift[:, None]  # [columns, n]: each site's key moved to the column
+    start = torch.searchsorted(keys, base - reach, out_int32=True)
+    found = torch.full((k, len(columns), n), -1, dtype=torch.int32, device=dev)
+    # keys are unique sorted integers, so slot m of a window holds a key >= base - reach + m: it
+    # can only be offsets oz >= m - reach, those from index ceil(m / dilation) on
+    for m in range(2 * reach + 1):
+        lo = -(-m // dilation)
+        cand = (start + m).clamp_(max=n - 1)
+        diff = keys.index_select(0, cand.view(-1)).view_as(cand) - base
+        found[lo:] = torch.where(diff == oz[lo:, None, None], cand, found[lo:])
+    own = torch.full((r, n), -1, dtype=torch.int32, device=dev)  # (0, 0, oz > 0): a later row
     rows32 = torch.arange(n, dtype=torch.int32, device=dev)
-    none = torch.full((n,), -1, dtype=torch.int32, device=dev)
-    zs = [(iz, (iz - r) * dilation) for iz in range(2 * r + 1)]
-    searched: list[int] = []  # offset indices searched (the other half are their mirrors)
-    neighbours: list[torch.Tensor] = []  # per searched offset: input row of each site, or -1
-    for ax, ay in itertools.product(range(k), repeat=2):
-        ox, oy = (ax - r) * dilation, (ay - r) * dilation
-        if (ox, oy) < (0, 0):
-            continue  # mirrored from (-ox, -oy)
-        base = keys + packer.delta((ox, oy, 0))
-        own = (ox, oy) == (0, 0)
-        # the window starts at the first key >= base + lowest; in its own column that is the row
-        # after i, and only the offsets above i are searched (those below are their mirrors)
-        lowest = 1 if own else -r * dilation
-        wanted = [(iz, oz) for iz, oz in zs if oz >= lowest]
-        if not wanted:
-            continue  # a 1x1x1 kernel: the identity alone
-        start = rows32 + 1 if own else torch.searchsorted(keys, base + lowest, out_int32=True)
-        # keys are unique integers, sorted: base + oz can only sit in window slots 0 .. oz - lowest
-        found = {iz: none for iz, _ in wanted}
-        for m in range(max(oz for _, oz in wanted) - lowest + 1):
-            cand = (start + m).clamp_(max=n - 1)
-            diff = keys.index_select(0, cand) - base
-            for iz, oz in wanted:
-                if m <= oz - lowest:
-                    found[iz] = torch.where(diff == oz, cand, found[iz])
-        for iz, _ in wanted:
-            searched.append(index(ax, ay, iz))
-            neighbours.append(found[iz])
-    if searched:
-        # compact all searched offsets at once: (offset, site) pairs in offset-major order
-        table = torch.stack(neighbours)
-        hit = table >= 0
-        counts = hit.sum(1).tolist()
-        sites = hit.nonzero()[:, 1]
-        nbrs = table[hit].to(torch.int64)
-        for fwd, sel, nbr in zip(searched, sites.split(counts), nbrs.split(counts)):
-            back = volume - 1 - fwd  # the mirrored offset -o
-            out_idx[fwd], in_idx[fwd] = sel, nbr
-            out_idx[back], in_idx[back] = nbr, sel
+    for m in range(1, reach + 1):
+        lo = -(-m // dilation) - 1
+        cand = (rows32 + m).clamp_(max=n - 1)
+        own[lo:] = torch.where(keys.index_select(0, cand) - keys == oz[r + 1 + lo:, None], cand, own[lo:])
+    searched = [(ax * k + ay) * k + iz for ax, ay in columns for iz in range(k)]
+    searched += [(r * k + r) * k + iz for iz in range(r + 1, k)]
+    table = torch.cat([found.transpose(0, 1).reshape(-1, n), own])  # [searched, n] input row or -1
+    # compact all searched offsets at once: (offset, site) pairs in offset-major order
+    flat = (table >= 0).view(-1).nonzero().squeeze(1)
+    bounds = torch.searchsorted(flat, torch.arange(len(searched) + 1, device=dev) * n)
+    counts = bounds.diff().tolist()
+    sites = flat.remainder(n)
+    nbrs = table.view(-1).index_select(0, flat).to(torch.int64)
+    for fwd, sel, nbr in zip(searched, sites.split(counts), nbrs.split(counts)):
+        back = volume - 1 - fwd  # the mirrored offset -o
+        out_idx[fwd], in_idx[fwd] = sel, nbr
+        out_idx[back], in_idx[back] = nbr, sel
     return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
 
 
