@@ -135,3 +135,36 @@ def test_recovery_trial_of_the_reference_is_scored_and_plotted(town, path, tmp_p
     assert rec["recovery"]["success"] and 0.0 < rec["recovery"]["time_s"] < 6.0
     md = write_report({"results": [rec], "towns": {"tiny": []}}, tmp_path / "report")
     assert "## Recovery" in md.read_text() and (tmp_path / "report" / "recovery-00.png").exists()
+
+
+TIMING = ("wall_s", "realtime_factor", "latency_ms_median")
+
+
+def _without_timing(results):
+    return [{k: v for k, v in r.items() if k not in TIMING}
+            | {"metrics": {k: v for k, v in r["metrics"].items() if k not in TIMING}} for r in results]
+
+
+def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its_journal(town, tmp_path, monkeypatch):
+    from lidarnav.eval import commands
+
+    scenarios = [Scenario("lane", f"lane-none-seed{seed}", str(town.osm), seed, LoopConfig(faults=None), distance_m=25.0)
+                 for seed in (0, 1)]
+    jobs = commands.drive_jobs(scenarios, [], [], expert=True)
+    journal = tmp_path / "results.json.partial.jsonl"
+    serial = commands.evaluate(jobs, THIN, progress=False, journal=journal)
+    parallel = commands.evaluate(jobs, THIN, progress=False, workers=2)
+    assert len(serial["results"]) == 2 and serial["results"][0]["seed"] == 0
+    assert _without_timing(parallel["results"]) == _without_timing(serial["results"])
+    assert str(town.osm) in serial["towns"]
+
+    # the journal holds both runs; cut its last line short, as an interruption mid-write would
+    lines = journal.read_text().splitlines()
+    assert len(lines) == 2
+    journal.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
+    ran = []
+    real_run = commands._Driver.run
+    monkeypatch.setattr(commands._Driver, "run", lambda self, job: ran.append(job.key) or real_run(self, job))
+    resumed = commands.evaluate(jobs, THIN, progress=False, journal=journal)
+    assert ran == [jobs[1].key]  # only the run whose line was cut short is driven again
+    assert _without_timing(resumed["results"]) == _without_timing(serial["results"])

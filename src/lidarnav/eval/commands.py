@@ -1,19 +1,26 @@
 """`lidarnav drive`, `lidarnav report` and `lidarnav demo`: closed-loop suites, their report, a short demo.
 
-`evaluate` runs every scenario with every controller (each checkpoint under each fusion mode,
-and the expert reference when asked) and returns one JSON-ready record per episode.
+`drive_jobs` pairs every scenario with every controller (each checkpoint under each fusion mode,
+and the expert reference when asked); `evaluate` runs the jobs, in worker processes if asked and
+resumable through a journal, and returns one JSON-ready record per episode.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
+import multiprocessing
+import os
 import tempfile
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from lidarnav.deploy.runtime import Runtime, load_policy
@@ -21,10 +28,12 @@ from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController, Town, episode_metrics, run_episode
 from lidarnav.eval.report import lane_table, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, suite_scenarios
+from lidarnav.data.osm import read_osm
 from lidarnav.files import write_json
 from lidarnav.sim.lidar import LidarConfig
 
 FUSIONS = ("none", "uniform", "evidential")
+JOURNAL_SUFFIX = ".partial.jsonl"
 # the shipped policies live in the repository's checkpoints/ (with the commands that made them);
 # an installed copy of the package without the repository beside it has none
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lidar_hybrid.pt"
@@ -68,43 +77,141 @@ def _json_safe(obj):
     return obj
 
 
-def evaluate(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
-             expert: bool, lidar: LidarConfig = LidarConfig(), progress: bool = True,
-             without_route: bool = False) -> dict:
-    """Run the scenarios with each checkpoint x fusion (and the expert reference); results and towns.
+@dataclass(frozen=True)
+class Job:
+    """One scenario driven by one controller: a checkpoint under a fusion mode, or the expert
+    reference (checkpoint None)."""
+
+    scenario: Scenario
+    checkpoint: str | None
+    fusion: str = "n/a"
+    show_route: bool = True
+
+    @property
+    def key(self) -> str:
+        """What identifies a finished job in a journal: the scenario, the controller and the
+        checkpoint's bytes (a retrained file under the same name is a different job)."""
+        if self.checkpoint is None:
+            return f"{self.scenario.name} | expert"
+        digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
+        return f"{self.scenario.name} | {Path(self.checkpoint).name}@{digest} | {self.fusion} | route={self.show_route}"
+
+
+def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
+               expert: bool, without_route: bool = False) -> list[Job]:
+    """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map.
     """
-    policies = []
+    controllers = []
     for ckpt in checkpoints:
-        policy, prepare = load_policy(ckpt)
+        policy, _ = load_policy(ckpt)
         routes = (True, False) if without_route and policy.uses_map else (True,)
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            for show in routes:
-                name = Path(ckpt).stem + ("" if show else " (no route)")
-                policies.append((f"{name} / {fusion}", fusion, policy, prepare, show))
-    controllers = [(lambda p=p, f=f, prep=prep, lab=lab, show=show:
-                    PolicyController(Runtime(p, f, prep, show_route=show), lab), f)
-                   for lab, f, p, prep, show in policies]
+            controllers += [(str(ckpt), fusion, show) for show in routes]
     if expert:
-        controllers.append((ExpertReference, "n/a"))
+        controllers.append((None, "n/a", True))
     if not controllers:
         raise ValueError("nothing to drive: give --checkpoint and/or --expert")
-    results, towns = [], {}
-    with tempfile.TemporaryDirectory() as tmp:
-        cache: dict[str, Town] = {}
-        jobs = [(sc, c) for sc in scenarios for c in controllers]
-        for sc, (make, fusion) in tqdm(jobs, desc="drive", unit="run", disable=not progress):
-            if sc.town not in cache:
-                cache[sc.town] = Town.load(sc.write_town(Path(tmp)), lidar, seed=0)
-                towns[sc.town] = [np.round(r.xy, 2).tolist() for r in cache[sc.town].network.roads]
-            town = cache[sc.town]
-            for path, start in sc.plan(town.network.graph()):
-                ep = run_episode(town, path, make(), sc.seed, sc.loop, start, sc.rotation,
-                                 sc.distance_m, sc.duration_s)
-                results.append(episode_record(sc, ep, fusion))
+    return [Job(sc, *c) for sc in scenarios for c in controllers]
+
+
+class _Driver:
+    """Runs jobs in one process, loading each town and checkpoint once."""
+
+    def __init__(self, folder: Path, lidar: LidarConfig) -> None:
+        self.folder, self.lidar = folder, lidar
+        self.towns: dict[str, Town] = {}
+        self.policies: dict[str, tuple] = {}
+
+    def controller(self, job: Job):
+        if job.checkpoint is None:
+            return ExpertReference()
+        if job.checkpoint not in self.policies:
+            self.policies[job.checkpoint] = load_policy(job.checkpoint)
+        policy, prepare = self.policies[job.checkpoint]
+        label = f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
+        return PolicyController(Runtime(policy, job.fusion, prepare, show_route=job.show_route), label)
+
+    def run(self, job: Job) -> list[dict]:
+        sc = job.scenario
+        if sc.town not in self.towns:
+            self.towns[sc.town] = Town.load(sc.write_town(self.folder), self.lidar, seed=0)
+        town = self.towns[sc.town]
+        return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
+                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion)
+                for path, start in sc.plan(town.network.graph())]
+
+
+_worker: _Driver | None = None
+
+
+def _start_worker(folder: Path, lidar: LidarConfig, threads: int) -> None:
+    global _worker
+    torch.set_num_threads(threads)
+    _worker = _Driver(folder, lidar)
+
+
+def _run_in_worker(job: Job) -> list[dict]:
+    return _worker.run(job)
+
+
+def read_journal(path: Path) -> dict[str, list[dict]]:
+    """Finished jobs of an interrupted run: key -> records. A line cut short by the interruption
+    is ignored (its job runs again)."""
+    done = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            done[entry["key"]] = entry["records"]
+    return done
+
+
+def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: bool = True,
+             workers: int = 1, journal: Path | None = None) -> dict:
+    """Run the jobs, `workers` processes side by side; results (in job order) and towns.
+
+    Episodes are seeded, so the results do not depend on the number of workers. With a journal,
+    each finished job is appended to it as one JSON line, and jobs already there are not run again:
+    an interrupted evaluation resumes where it stopped.
+    """
+    done = read_journal(journal) if journal is not None else {}
+    keys = [job.key for job in jobs]
+    todo = [(key, job) for key, job in zip(keys, jobs) if key not in done]
+    with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="drive",
+                                                    unit="run", disable=not progress) as bar:
+        folder = Path(tmp)
+        towns = {}
+        for sc in (job.scenario for job in jobs):
+            if sc.town not in towns:  # road polylines for the report's maps
+                towns[sc.town] = [np.round(r.xy, 2).tolist() for r in read_osm(sc.write_town(folder)).roads]
+
+        def finish(key: str, records: list[dict]) -> None:
+            done[key] = records = _json_safe(records)  # as a resumed run reads them back
+            if journal is not None:
+                with open(journal, "a") as f:
+                    f.write(json.dumps({"key": key, "records": records}) + "\n")
+                    f.flush()
+                    os.fsync(f.fileno())
+            bar.update()
+
+        if workers <= 1 or len(todo) <= 1:
+            driver = _Driver(folder, lidar)
+            for key, job in todo:
+                finish(key, driver.run(job))
+        else:
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_start_worker, initargs=(folder, lidar, threads)) as pool:
+                running = {pool.submit(_run_in_worker, job): key for key, job in todo}
+                for future in as_completed(running):
+                    finish(running[future], future.result())
+    results = [record for key in keys for record in done[key]]
     return {"results": results, "towns": towns, "lidar_azimuth_steps": lidar.azimuth_steps}
 
 
@@ -116,10 +223,12 @@ def _drive(args: argparse.Namespace) -> int:
         if s.name not in seen:
             seen.add(s.name)
             unique.append(s)
-    data = evaluate(unique, args.checkpoint, args.fusion, args.expert, LidarConfig(azimuth_steps=args.azimuth_steps),
-                    without_route=args.without_route)
+    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route)
+    journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
+    data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
         write_json(Path(args.json), _json_safe(data), indent=None)
+        journal.unlink(missing_ok=True)
     if args.report:
         print(f"report: {write_report(data, args.report)}")
     if any(r["suite"] == "lane" for r in data["results"]):
@@ -143,7 +252,7 @@ def _demo(args: argparse.Namespace) -> int:
                 f"not a learned model) drives; train one (`lidarnav train`) or pass --checkpoint.")
         print(note)
     scenarios = list(suite_scenarios("lane", 1, True, args.lane_m))
-    data = evaluate(scenarios, checkpoints, FUSIONS, expert=True)
+    data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
     data["note"] = note + f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR failure every 50 m."
     print(lane_table(data["results"]))
     write_json(Path(args.out) / "results.json", _json_safe(data), indent=None)
@@ -166,7 +275,11 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lane-m", type=float, default=500.0, help="metres per lane-stable run (default %(default)s)")
     p.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,
                    help="LiDAR azimuth steps; keep the training drives' value (default %(default)s)")
-    p.add_argument("--json", metavar="PATH", help="write all results here")
+    p.add_argument("--workers", type=int, default=1,
+                   help="episodes driven side by side in worker processes (default %(default)s)")
+    p.add_argument("--json", metavar="PATH",
+                   help=f"write all results here; finished runs are kept in PATH{JOURNAL_SUFFIX} "
+                        "until then, and a rerun with the same PATH resumes from them")
     p.add_argument("--report", metavar="DIR", help="also write the report folder")
     p.set_defaults(func=_drive)
 
@@ -185,4 +298,5 @@ def add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", help=f"policy checkpoint (default: the shipped {SHIPPED_CHECKPOINT.name})")
     p.add_argument("--lane-m", type=float, default=300.0, help="metres per run (default %(default)s)")
     p.add_argument("--out", default="demo-report", metavar="DIR", help="report folder (default %(default)s)")
+    p.add_argument("--workers", type=int, default=1, help="runs side by side in worker processes (default %(default)s)")
     p.set_defaults(func=_demo)

@@ -42,7 +42,7 @@ class Scenario:
 
     suite: str
     name: str
-    town: str  # "test-<i>" or "track"
+    town: str  # "test-<i>", "track" or an OSM file
     seed: int  # route and sensor noise
     loop: LoopConfig = field(default_factory=LoopConfig)
     distance_m: float | None = None
@@ -51,7 +51,9 @@ class Scenario:
     straight_start: bool = False  # start where the route runs straightest (recovery)
 
     def write_town(self, folder: Path) -> Path:
-        """Write this scenario's town as OSM into `folder` (once per town name)."""
+        """This scenario's town as OSM: the file itself, or generated into `folder` (once per name)."""
+        if self.town.endswith((".osm", ".osm.gz", ".osm.bz2", ".osm.pbf")):
+            return Path(self.town)
         out = Path(folder) / f"{self.town}.osm"
         if not out.exists():
             if self.town == "track":
