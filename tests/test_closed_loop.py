@@ -157,6 +157,8 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     assert len(serial["results"]) == 2 and serial["results"][0]["seed"] == 0
     assert _without_timing(parallel["results"]) == _without_timing(serial["results"])
     assert str(town.osm) in serial["towns"]
+    driven = serial["throughput"]["simulated_s"]
+    assert driven == pytest.approx(sum(r["metrics"]["duration_s"] for r in serial["results"]))
 
     # the journal holds both runs; cut its last line short, as an interruption mid-write would
     lines = journal.read_text().splitlines()
@@ -168,3 +170,4 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     resumed = commands.evaluate(jobs, THIN, progress=False, journal=journal)
     assert ran == [jobs[1].key]  # only the run whose line was cut short is driven again
     assert _without_timing(resumed["results"]) == _without_timing(serial["results"])
+    assert resumed["throughput"]["simulated_s"] < driven  # counts only what this call drove

@@ -14,6 +14,7 @@ import math
 import multiprocessing
 import os
 import tempfile
+import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -180,6 +181,7 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
     each finished job is appended to it as one JSON line, and jobs already there are not run again:
     an interrupted evaluation resumes where it stopped.
     """
+    wall = time.perf_counter()
     done = read_journal(journal) if journal is not None else {}
     keys = [job.key for job in jobs]
     todo = [(key, job) for key, job in zip(keys, jobs) if key not in done]
@@ -212,7 +214,17 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
                 for future in as_completed(running):
                     finish(running[future], future.result())
     results = [record for key in keys for record in done[key]]
-    return {"results": results, "towns": towns, "lidar_azimuth_steps": lidar.azimuth_steps}
+    wall = time.perf_counter() - wall
+    driven = sum(r["metrics"]["duration_s"] for key, _ in todo for r in done[key])
+    return {"results": results, "towns": towns, "lidar_azimuth_steps": lidar.azimuth_steps,
+            "throughput": {"simulated_s": driven, "wall_s": wall, "workers": workers,
+                           "realtime_factor": driven / wall if wall > 0 else math.nan}}
+
+
+def throughput_line(data: dict) -> str:
+    t = data["throughput"]
+    return (f"simulated {t['simulated_s']:.0f} s in {t['wall_s']:.0f} s of wall time with {t['workers']} "
+            f"worker(s): {t['realtime_factor']:.2f}x real time")
 
 
 def _drive(args: argparse.Namespace) -> int:
@@ -233,6 +245,7 @@ def _drive(args: argparse.Namespace) -> int:
         print(f"report: {write_report(data, args.report)}")
     if any(r["suite"] == "lane" for r in data["results"]):
         print(lane_table(data["results"]))
+    print(throughput_line(data))
     return 0
 
 
@@ -255,6 +268,7 @@ def _demo(args: argparse.Namespace) -> int:
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
     data["note"] = note + f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR failure every 50 m."
     print(lane_table(data["results"]))
+    print(throughput_line(data))
     write_json(Path(args.out) / "results.json", _json_safe(data), indent=None)
     print(f"report: {write_report(data, args.out)}")
     return 0
