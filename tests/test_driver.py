@@ -202,3 +202,28 @@ def test_junctions_of_a_long_route_sit_at_their_nodes():
         # the junction is where the path passes its node (not a stretch that drifted away)
         assert dist[np.argmin(np.abs(path.s - j.s))] < dist[near].min() + 0.5
         assert dist[near].min() < 12.0
+
+
+def test_swerves_leave_the_lane_centre_and_recover_with_the_swerve_labelled_junk():
+    path = lane_path(_cross(), [1, 0, 2])  # 240 m due east
+    params = DriverParams(swerve_every=50.0)
+    log = _drive(path, seed=2, params=params)
+    lateral = np.array([c.lateral for c, _ in log])
+    kappa = np.array([c.curvature for c, _ in log])
+    s = np.array([c.s for c, _ in log])
+    junk = np.array([c.maneuver == "junk" for c, _ in log])
+    # a swerve holds one curvature for swerve_s (pure pursuit never repeats itself exactly)
+    held = np.flatnonzero(np.abs(np.diff(kappa)) < 1e-12) + 1
+    runs = np.split(held, np.flatnonzero(np.diff(held) > 1) + 1)
+    assert len(runs) >= 2 and all(len(r) == round(params.swerve_s / params.dt) - 1 for r in runs[:-1])
+    for run in runs[:-1]:  # the last may be cut short by the end of the route
+        start, end = run[0] - 1, run[-1]
+        assert junk[start:end + 1].all()
+        assert junk[(s > s[start] - params.swerve_margin) & (s < s[start])].all()  # labels that hold it
+        after = np.abs(lateral[end:end + 40])
+        assert after.max() > 0.4  # well beyond the gentle disturbance (0.2 m std)
+        if end + 80 < len(log):
+            assert np.abs(lateral[end + 60:end + 80]).max() < 0.4  # steered back to the centre
+    assert not junk[50:].all() and np.abs(lateral[~junk]).max() < params.junk_offset
+    plain = _drive(path, seed=2)
+    assert not any(c.maneuver == "junk" for c, _ in plain[50:])  # no swerves unless asked

@@ -262,12 +262,20 @@ class DriverParams:
     max_lookahead: float = 12.0
     steer_noise_std: float = 0.012  # of the executed curvature (1/m): 0.2 m lateral std
     steer_noise_tau: float = 0.5
+    # Swerves: every ~swerve_every m (0: never), outside turns, the driver holds a curvature of
+    # up to +-swerve_curvature for swerve_s, then steers back: the log holds recoveries from
+    # offsets and headings that the gentle disturbance never reaches. The swerve itself and the
+    # swerve_margin m before it (whose future labels contain it) are labelled junk.
+    swerve_every: float = 0.0
+    swerve_curvature: float = 0.03
+    swerve_s: float = 1.0
+    swerve_margin: float = 12.0
     dt: float = 0.1
     turn_angle: float = math.radians(30.0)
     turn_before: float = 15.0
     turn_after: float = 10.0
-    junk_offset: float = 1.0
-    junk_heading: float = 0.3
+    junk_offset: float = 2.5  # beyond these the car is off its lane: not driving to learn from
+    junk_heading: float = 0.6
 
 
 @dataclass(frozen=True)
@@ -289,6 +297,8 @@ class ExpertDriver:
         self.steer_noise = 0.0
         self.s = 0.0
         self.speed_profile = self._speed_profile()
+        self._swerve_frames, self._swerve_kappa = 0, 0.0
+        self._next_swerve = self._schedule_swerve(0.0)
         turn = np.zeros(len(path.s), dtype=bool)
         for j in path.junctions:
             if abs(j.turn) > params.turn_angle:
@@ -302,6 +312,15 @@ class ExpertDriver:
         for i in range(len(v) - 2, -1, -1):  # brake in time for what lies ahead
             v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * p.brake * ds[i]))
         return v
+
+    def _schedule_swerve(self, after: float) -> float:
+        p = self.params
+        if p.swerve_every <= 0:
+            return math.inf
+        return after + p.swerve_margin + p.swerve_every * self.rng.uniform(0.5, 1.5)
+
+    def _in_turn(self, s: float) -> bool:
+        return bool(self._turn[min(int(np.searchsorted(self.path.s, s)), len(self._turn) - 1)])
 
     @property
     def finished(self) -> bool:
@@ -320,12 +339,25 @@ class ExpertDriver:
         c, n = math.cos(state.yaw), math.sin(state.yaw)
         fwd, left = c * dx + n * dy, -n * dx + c * dy
         kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6) + self.steer_noise
+        if self._swerve_frames == 0 and self.s >= self._next_swerve:
+            if self._in_turn(self.s):  # not in a turn: wait for the next straight stretch
+                self._next_swerve = self.s + p.swerve_margin
+            else:
+                self._swerve_frames = max(round(p.swerve_s / p.dt), 1)
+                self._swerve_kappa = p.swerve_curvature * self.rng.uniform(0.4, 1.0) * self.rng.choice((-1.0, 1.0))
+        swerving = self._swerve_frames > 0
+        if swerving:
+            kappa = self._swerve_kappa
+            self._swerve_frames -= 1
+            if self._swerve_frames == 0:
+                self._next_swerve = self._schedule_swerve(self.s)
         # speed: the profile a little ahead, to cover the actuation latency
         i = min(int(np.searchsorted(self.path.s, self.s + state.speed * 0.5)), len(self.path.s) - 1)
         heading_err = abs(math.remainder(state.yaw - heading, 2 * math.pi))
-        if abs(lateral) > p.junk_offset or heading_err > p.junk_heading or state.speed < 1.0:
+        if (swerving or self.s >= self._next_swerve - p.swerve_margin or abs(lateral) > p.junk_offset
+                or heading_err > p.junk_heading or state.speed < 1.0):
             label = "junk"
-        elif self._turn[min(int(np.searchsorted(self.path.s, self.s)), len(self._turn) - 1)]:
+        elif self._in_turn(self.s):
             label = "turn"
         else:
             label = "lane_stable"

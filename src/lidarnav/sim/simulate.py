@@ -120,7 +120,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
 def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
-                       driver_params=DriverParams(steer_noise_std=args.steer_noise))
+                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
@@ -136,4 +136,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--steer-noise", type=float, default=DriverParams.steer_noise_std, metavar="STD",
                    help="the driver's steering disturbance, 1/m of curvature (default %(default)s): "
                         "how far the car strays from the lane centre and is steered back")
+    p.add_argument("--swerve-every", type=float, default=DriverParams.swerve_every, metavar="M",
+                   help="swerve off the lane centre about every M metres and recover, for recovery data "
+                        "(the swerves are labelled junk; default %(default)s: never)")
     p.set_defaults(func=_run)
