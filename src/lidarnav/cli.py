@@ -25,6 +25,7 @@ COMMANDS = [
     ("lidarnav.eval.commands", "add_drive"),
     ("lidarnav.eval.commands", "add_report"),
     ("lidarnav.eval.commands", "add_demo"),
+    ("lidarnav.eval.probe", "add_probe"),
     ("lidarnav.train.trainer", "add_train"),
 ]
 
