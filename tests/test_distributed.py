@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime
+
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -48,7 +50,9 @@ def _grads(model: nn.Module, samples: list[dict]) -> tuple[dict, dict]:
 def _worker(rank: int, world: int, init: str, state: dict, samples: list[dict], out: str) -> None:
     """Gradients of this process's share of the batch: through `wrap` (synced BatchNorm), then plain DDP."""
     torch.set_num_threads(1)
-    dist.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=world)
+    # a peer that dies would leave the other waiting for gloo's default 30 min: fail fast instead
+    dist.init_process_group("gloo", init_method=f"file://{init}", rank=rank, world_size=world,
+                            timeout=datetime.timedelta(seconds=120))
     try:
         share = len(samples) // world
         mine = samples[rank * share:(rank + 1) * share]
