@@ -166,8 +166,10 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     journal.write_text(lines[0] + "\n" + lines[1][: len(lines[1]) // 2])
     ran = []
     real_run = commands._Driver.run
-    monkeypatch.setattr(commands._Driver, "run", lambda self, job: ran.append(job.key) or real_run(self, job))
+    monkeypatch.setattr(commands._Driver, "run", lambda self, job: ran.append(job.key(THIN)) or real_run(self, job))
     resumed = commands.evaluate(jobs, THIN, progress=False, journal=journal)
-    assert ran == [jobs[1].key]  # only the run whose line was cut short is driven again
+    assert ran == [jobs[1].key(THIN)]  # only the run whose line was cut short is driven again
     assert _without_timing(resumed["results"]) == _without_timing(serial["results"])
     assert resumed["throughput"]["simulated_s"] < driven  # counts only what this call drove
+    longer = [Scenario(sc.suite, sc.name, sc.town, sc.seed, sc.loop, distance_m=30.0) for sc in scenarios]
+    assert commands.drive_jobs(longer, [], [], expert=True)[0].key(THIN) != jobs[0].key(THIN)  # not reused

@@ -88,14 +88,16 @@ class Job:
     fusion: str = "n/a"
     show_route: bool = True
 
-    @property
-    def key(self) -> str:
-        """What identifies a finished job in a journal: the scenario, the controller and the
-        checkpoint's bytes (a retrained file under the same name is a different job)."""
+    def key(self, lidar: LidarConfig) -> str:
+        """What identifies a finished job in a journal: the scenario with all its settings, the
+        LiDAR, the controller and the checkpoint's bytes (a retrained file under the same name,
+        or another --lane-m, is another job)."""
+        settings = hashlib.sha1(repr((self.scenario, lidar)).encode()).hexdigest()[:12]
         if self.checkpoint is None:
-            return f"{self.scenario.name} | expert"
+            return f"{self.scenario.name}@{settings} | expert"
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
-        return f"{self.scenario.name} | {Path(self.checkpoint).name}@{digest} | {self.fusion} | route={self.show_route}"
+        return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
+                f" | route={self.show_route}")
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
@@ -183,7 +185,7 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
     """
     wall = time.perf_counter()
     done = read_journal(journal) if journal is not None else {}
-    keys = [job.key for job in jobs]
+    keys = [job.key(lidar) for job in jobs]
     todo = [(key, job) for key, job in zip(keys, jobs) if key not in done]
     with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="drive",
                                                     unit="run", disable=not progress) as bar:
