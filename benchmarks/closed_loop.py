@@ -31,10 +31,11 @@ def main() -> int:
     from lidarnav.deploy import Runtime
     from lidarnav.eval.closed_loop import ExpertReference, PolicyController, episode_metrics, run_episode, Town
     from lidarnav.eval.scenarios import lane_scenarios
+    from lidarnav.sim.faults import FaultConfig
     from lidarnav.files import write_json
     from lidarnav.models import Policy, PolicyConfig
 
-    sc = next(lane_scenarios(1, True, args.metres))
+    sc = next(lane_scenarios(1, FaultConfig(), args.metres))
     with tempfile.TemporaryDirectory() as tmp:
         town = Town.load(sc.write_town(Path(tmp)))
         (path, start), = sc.plan(town.network.graph())

@@ -49,3 +49,13 @@ def test_maneuvers_junctions_and_spread():
     mean, std, n = metrics.mean_spread([1.0, 3.0, math.nan])
     assert (mean, n) == (2.0, 2) and std == pytest.approx(math.sqrt(2.0))
     assert metrics.mean_spread([])[2] == 0
+
+
+def test_failure_tags_name_the_length_when_it_is_not_the_default():
+    from lidarnav.eval.scenarios import failure_tag, lane_scenarios
+    from lidarnav.sim.faults import FaultConfig
+
+    assert failure_tag(None) == "none" and failure_tag(FaultConfig()) == "every50m"
+    assert failure_tag(FaultConfig(frames=10)) == "every50m-10f"
+    long = next(lane_scenarios(1, FaultConfig(frames=10)))
+    assert long.loop.faults.frames == 10 and "every50m-10f" in long.name

@@ -28,9 +28,10 @@ from lidarnav.deploy.runtime import Runtime, load_policy
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController, Town, episode_metrics, run_episode
 from lidarnav.eval.report import lane_table, write_report
-from lidarnav.eval.scenarios import SUITES, Scenario, suite_scenarios
+from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import write_json
+from lidarnav.sim.faults import FaultConfig
 from lidarnav.sim.lidar import LidarConfig
 
 FUSIONS = ("none", "uniform", "evidential")
@@ -45,7 +46,7 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
     rec = {
         "suite": sc.suite, "scenario": sc.name, "town": sc.town, "seed": sc.seed,
         "controller": ep.controller, "fusion": fusion,
-        "failures": "every50m" if sc.loop.faults else "none",
+        "failures": failure_tag(sc.loop.faults),
         "metrics": episode_metrics(ep), "wall_s": ep.wall_s,
         "interventions": [list(map(float, iv)) for iv in ep.interventions],
         "trace": {k: np.round(getattr(ep, k), 6).tolist()
@@ -231,7 +232,9 @@ def throughput_line(data: dict) -> str:
 
 def _drive(args: argparse.Namespace) -> int:
     scenarios = [s for f in args.failures
-                 for s in suite_scenarios(args.suite, args.seeds, f == "every50m", args.lane_m)]
+                 for s in suite_scenarios(args.suite, args.seeds,
+                                          FaultConfig(frames=args.failure_frames) if f == "every50m" else None,
+                                          args.lane_m)]
     seen, unique = set(), []
     for s in scenarios:  # recovery ignores the failure setting: run it once
         if s.name not in seen:
@@ -266,7 +269,7 @@ def _demo(args: argparse.Namespace) -> int:
         note = (f"NO CHECKPOINT: {ckpt} does not exist, so only the expert reference (true pose, "
                 f"not a learned model) drives; train one (`lidarnav train`) or pass --checkpoint.")
         print(note)
-    scenarios = list(suite_scenarios("lane", 1, True, args.lane_m))
+    scenarios = list(suite_scenarios("lane", 1, FaultConfig(), args.lane_m))
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
     data["note"] = note + f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR failure every 50 m."
     print(lane_table(data["results"]))
@@ -287,6 +290,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
+    p.add_argument("--failure-frames", type=int, default=FaultConfig.frames, metavar="N",
+                   help="frames each LiDAR failure lasts (default %(default)s)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default %(default)s)")
     p.add_argument("--lane-m", type=float, default=500.0, help="metres per lane-stable run (default %(default)s)")
     p.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,

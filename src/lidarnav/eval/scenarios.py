@@ -142,10 +142,19 @@ def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list
     return route
 
 
-def lane_scenarios(seeds: int, failures: bool, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
-    """Lane-stable runs, seed i on test town i % towns."""
-    loop = LoopConfig(faults=FaultConfig() if failures else None)
-    tag = "every50m" if failures else "none"
+def failure_tag(faults: FaultConfig | None) -> str:
+    """How a run's LiDAR failures are named in scenarios and tables: none, every50m, every50m-10f
+    (the failure length in frames, when it is not the default)."""
+    if faults is None:
+        return "none"
+    tag = f"every{faults.every_m:g}m"
+    return tag if faults.frames == FaultConfig.frames else f"{tag}-{faults.frames}f"
+
+
+def lane_scenarios(seeds: int, faults: FaultConfig | None, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
+    """Lane-stable runs, seed i on test town i % towns, with `faults` (None: no failures)."""
+    loop = LoopConfig(faults=faults)
+    tag = failure_tag(faults)
     for seed in range(seeds):
         yield Scenario("lane", f"lane-{tag}-seed{seed}", f"test-{seed % towns}", seed, loop, distance_m=lane_m)
 
@@ -160,21 +169,22 @@ def recovery_scenarios(seeds: int, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[S
                                duration_s=12.0, rotation=sign * math.radians(angle), straight_start=True)
 
 
-def intersection_scenarios(seeds: int, failures: bool = False) -> Iterator[Scenario]:
+def intersection_scenarios(seeds: int, faults: FaultConfig | None = None) -> Iterator[Scenario]:
     """The junction tour of the test track, once per seed (sensor noise differs)."""
-    loop = LoopConfig(faults=FaultConfig() if failures else None)
+    loop = LoopConfig(faults=faults)
     for seed in range(seeds):
         yield Scenario("intersections", f"intersections-seed{seed}", "track", seed, loop, distance_m=math.inf)
 
 
-def suite_scenarios(suite: str, seeds: int, failures: bool, lane_m: float = 500.0) -> list[Scenario]:
-    """The scenarios of one suite ("lane", "recovery", "intersections") or of "all"."""
+def suite_scenarios(suite: str, seeds: int, faults: FaultConfig | None, lane_m: float = 500.0) -> list[Scenario]:
+    """The scenarios of one suite ("lane", "recovery", "intersections") or of "all"; recovery
+    trials have no failures whatever `faults` says."""
     if suite == "all":
-        return [s for name in SUITES for s in suite_scenarios(name, seeds, failures, lane_m)]
+        return [s for name in SUITES for s in suite_scenarios(name, seeds, faults, lane_m)]
     if suite == "lane":
-        return list(lane_scenarios(seeds, failures, lane_m))
+        return list(lane_scenarios(seeds, faults, lane_m))
     if suite == "recovery":
         return list(recovery_scenarios(seeds))
     if suite == "intersections":
-        return list(intersection_scenarios(seeds, failures))
+        return list(intersection_scenarios(seeds, faults))
     raise ValueError(f"unknown suite {suite!r}; choose from {SUITES + ('all',)}")
