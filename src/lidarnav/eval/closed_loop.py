@@ -203,7 +203,6 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                                              "curvature", "prediction", "variance", "latency", "fault")}
     interventions: list[tuple[float, float, float, float]] = []
     progress = start_s
-    half = params.wheelbase / 2.0  # the sensor stands above the car's centre
     wall = time.perf_counter()
     while True:
         state = car.state
@@ -221,8 +220,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
             controller.reset()
             offset, heading_error = 0.0, 0.0
         speed = speed_driver.act(state).speed
-        cx, cy = state.x + half * math.cos(state.yaw), state.y + half * math.sin(state.yaw)
-        pose = town.world.pose_on_ground(cx, cy, state.yaw)
+        pose = town.world.sensor_pose(state.x, state.y, state.yaw, params.wheelbase)
         scan = town.lidar.scan(pose, rng_lidar)
         fault = None
         if faults is not None:

@@ -73,12 +73,9 @@ def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, fl
     rng = np.random.default_rng(seed)
 
     def x0(x: float, y: float, heading: float, offset: float, yaw: float) -> float:
-        # (car_x, car_y) is the rear axle, as in the closed loop; the sensor stands above the
-        # car's centre, half a wheelbase ahead
+        # (car_x, car_y) is the rear axle, as in the closed loop
         car_x, car_y = x - offset * math.sin(heading), y + offset * math.cos(heading)
-        half = wheelbase / 2.0
-        pose = world.pose_on_ground(car_x + half * math.cos(heading + yaw), car_y + half * math.sin(heading + yaw),
-                                    heading + yaw)
+        pose = world.sensor_pose(car_x, car_y, heading + yaw, wheelbase)
         gps = None
         if runtime.uses_map:
             lat, lon = projection.to_latlon(np.array([car_x]), np.array([car_y]))

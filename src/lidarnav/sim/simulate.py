@@ -11,7 +11,6 @@ is written beside the drive.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -104,14 +103,12 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
         while car.state.distance < goal and not driver.finished:
             state = car.state
             cmd = driver.act(state)
-            half = params.wheelbase / 2.0  # the sensor stands above the car's centre
-            cx, cy = state.x + half * math.cos(state.yaw), state.y + half * math.sin(state.yaw)
-            pose = world.pose_on_ground(cx, cy, state.yaw)
+            pose = world.sensor_pose(state.x, state.y, state.yaw, params.wheelbase)
             scan = lidar.scan(pose, rng_lidar)
             packet = ins.packet(state, z=pose[2], roll=pose[5], pitch=pose[4])
             writer.write_frame(scan, packet, START_TIME + state.t, maneuver=cmd.maneuver)
             counts[cmd.maneuver] = counts.get(cmd.maneuver, 0) + 1
-            driven.append((cx, cy))
+            driven.append(pose[:2])
             car.step(cmd.curvature, cmd.speed)
             bar.update(min(round(car.state.distance), bar.total) - bar.n)
     plot_topdown(world, np.array(driven), out / "town.png")

@@ -18,6 +18,7 @@ Frames: world x east, y north, z up, metres (the OSM local projection of `World.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -396,6 +397,12 @@ class World:
         t = self._ground_scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
         t = t.reshape(x.shape)
         return np.where(np.isfinite(t), top - t, np.nan)
+
+    def sensor_pose(self, x: float, y: float, yaw: float, wheelbase: float = 2.7) -> tuple[float, ...]:
+        """pose_on_ground of a car whose rear axle is at (x, y): the LiDAR stands above the car's
+        centre, half a wheelbase ahead of the axle."""
+        half = wheelbase / 2.0
+        return self.pose_on_ground(x + half * math.cos(yaw), y + half * math.sin(yaw), yaw, wheelbase)
 
     def pose_on_ground(self, x: float, y: float, yaw: float, wheelbase: float = 2.7,
                        track: float = 1.6) -> tuple[float, float, float, float, float, float]:
