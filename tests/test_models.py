@@ -9,6 +9,7 @@ from lidarnav.models import (
     BACKBONES, FastLiDARNet, MapEncoder, MinkNet, PointNet, Policy, PolicyConfig, epistemic_var, hybrid_loss,
 )
 from lidarnav.models.evidential import DEFAULT_EPS
+from lidarnav.models.pointnet import subsample_points
 
 K = 3
 
@@ -112,6 +113,40 @@ def test_pointnet_is_invariant_to_point_order():
         a = policy(_batch((coords, feats))).x
         b = policy(_batch((coords[perm], feats[perm]))).x
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_pointnet_max_points_keeps_a_subset_of_each_scan():
+    big, small = _scan(8, n=400), _scan(9, n=40)
+    x = _batch(big, _empty(), small)
+    n_big = len(big[0])
+    rows = {tuple(r) for r in torch.cat([x.coords.float(), x.feats], 1).tolist()}
+    for random in (False, True):
+        torch.manual_seed(1)
+        kept = subsample_points(x, 100, random=random)
+        items = kept.coords[:, 0]
+        assert torch.bincount(items, minlength=3).tolist() == [100, 0, len(small[0])]
+        assert {tuple(r) for r in torch.cat([kept.coords.float(), kept.feats], 1).tolist()} <= rows
+        assert len(torch.unique(kept.coords, dim=0)) == len(kept.coords)  # no row twice
+    # eval: evenly spaced over the scan's rows (row j * n / m), the same every call
+    first = subsample_points(x, 100, random=False)
+    torch.testing.assert_close(first.coords[:100], x.coords[(torch.arange(100) * n_big) // 100])
+    torch.testing.assert_close(subsample_points(x, 100, random=False).feats, first.feats)
+    # training: a different subset at each call
+    torch.manual_seed(2)
+    a = subsample_points(x, 100, random=True).coords
+    b = subsample_points(x, 100, random=True).coords
+    assert not torch.equal(a, b)
+    assert subsample_points(x, 400, random=True) is x  # under the cap: untouched
+
+
+def test_pointnet_with_max_points_reads_that_many_points_in_eval():
+    policy = Policy(PolicyConfig(backbone="pointnet", map=False, k=K, hidden=(32,), max_points=50)).eval()
+    coords, feats = _scan(10)
+    evenly = (torch.arange(50) * len(coords)) // 50
+    with torch.no_grad():
+        torch.testing.assert_close(policy(_batch((coords, feats))).x, policy(_batch((coords[evenly], feats[evenly]))).x)
+    with pytest.raises(ValueError, match="pointnet backbone only"):
+        PolicyConfig(backbone="fastlidarnet", max_points=50)
 
 
 def test_nig_outputs_respect_the_floors():

@@ -13,6 +13,10 @@ fully connected 64 instead of 64-128-1024 and 512-256) so that the network lands
 0.87M parameters and 7.88 GMACs on ~40k points; each starts near the identity transform. The
 original's orthogonality regularizer on the feature transform is not used (the paper's loss has
 none).
+
+max_points > 0 keeps at most that many points of each scan, as PointNet is usually trained (its
+cost grows linearly with the points): a random subset in training mode, evenly spaced rows in
+eval mode, so deployment is deterministic. 0 keeps every point (the efficiency comparison).
 """
 
 from __future__ import annotations
@@ -80,13 +84,36 @@ class TNet(nn.Module):
         return self.out(self.fc(pooled)).view(-1, self.size, self.size)
 
 
+def subsample_points(x: sparse.SparseTensor, max_points: int, random: bool) -> sparse.SparseTensor:
+    """At most max_points rows of each batch item: a random subset, or evenly spaced rows."""
+    batch = x.coords[:, 0].to(torch.int64)
+    counts = torch.bincount(batch, minlength=x.batch_size)
+    if len(batch) == 0 or int(counts.max()) <= max_points:
+        return x
+    if random:  # rows grouped by item, in random order within each
+        order = torch.argsort(batch.double() + torch.rand(len(batch), dtype=torch.float64, device=batch.device))
+    else:
+        order = torch.argsort(batch, stable=True)
+    kept = counts.clamp(max=max_points)
+    item = torch.repeat_interleave(torch.arange(len(counts), device=batch.device), kept)
+    j = torch.arange(len(item), device=batch.device) - torch.repeat_interleave(torch.cumsum(kept, 0) - kept, kept)
+    if not random:
+        j = j * counts[item] // kept[item]
+    rows = order[torch.cumsum(counts, 0)[item] - counts[item] + j]
+    return sparse.SparseTensor(feats=x.feats[rows], coords=x.coords[rows], stride=x.stride, batch_size=x.batch_size)
+
+
 class PointNetEncoder(nn.Module):
     """Points (a SparseTensor's rows, [N, in_channels], x y z first) -> global feature [B, 1024]."""
 
-    def __init__(self, in_channels: int = 4, first: Sequence[int] = (64, 64), second: Sequence[int] = (64, 128, 1024)):
+    def __init__(self, in_channels: int = 4, first: Sequence[int] = (64, 64), second: Sequence[int] = (64, 128, 1024),
+                 max_points: int = 0):
         super().__init__()
         if in_channels < 3:
             raise ValueError(f"PointNet needs x y z as the first channels, got in_channels={in_channels}")
+        if max_points < 0:
+            raise ValueError(f"max_points must be >= 0 (0: all points), got {max_points}")
+        self.max_points = max_points
         self.input_tnet = TNet(in_channels, 3)
         self.first = SharedMLP([in_channels, *first])
         self.feature_tnet = TNet(first[-1], first[-1])
@@ -95,6 +122,8 @@ class PointNetEncoder(nn.Module):
         self.out_channels = second[-1]
 
     def forward(self, x: sparse.SparseTensor) -> torch.Tensor:
+        if self.max_points:
+            x = subsample_points(x, self.max_points, random=self.training)
         batch = x.coords[:, 0].to(torch.int64)
         xyz = self.transform(x.feats[:, :3], batch, self.input_tnet(x))
         x = self.first(x.replace(torch.cat([xyz, x.feats[:, 3:]], 1)))

@@ -38,7 +38,8 @@ class PolicyConfig(PlainConfig):
     """What a policy is: encoder kind, map input or not, head kind, K lookaheads `spacing` m apart.
 
     `in_channels` are the per-voxel features (mean x y z reflectance: 4); `map_channels` those of
-    the route image (roads, route: 2); `hidden` the fully connected widths of the head.
+    the route image (roads, route: 2); `hidden` the fully connected widths of the head;
+    `max_points` > 0 caps the points of each scan PointNet reads (see `PointNetEncoder`).
     """
 
     backbone: BackboneKind = "fastlidarnet"
@@ -49,6 +50,7 @@ class PolicyConfig(PlainConfig):
     in_channels: int = 4
     map_channels: int = 2
     hidden: tuple[int, ...] = (256, 256)
+    max_points: int = 0
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -57,6 +59,9 @@ class PolicyConfig(PlainConfig):
             raise ValueError(f"head must be one of {HEAD_KINDS}, got {self.head!r}")
         if self.k < 1 or not self.spacing > 0 or self.in_channels < 1 or self.map_channels < 1:
             raise ValueError(f"PolicyConfig needs k >= 1, spacing > 0 and positive channel counts: {self}")
+        if self.max_points and self.backbone != "pointnet" or self.max_points < 0:
+            raise ValueError(f"max_points (>= 0) applies to the pointnet backbone only, got {self.max_points} "
+                             f"for {self.backbone!r}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
@@ -66,7 +71,8 @@ class Policy(nn.Module):
     def __init__(self, config: PolicyConfig = PolicyConfig()):
         super().__init__()
         self.config = config
-        self.encoder = BACKBONES[config.backbone](in_channels=config.in_channels)
+        options = {"max_points": config.max_points} if config.max_points else {}
+        self.encoder = BACKBONES[config.backbone](in_channels=config.in_channels, **options)
         self.map_encoder = MapEncoder(config.map_channels) if config.map else None
         features = self.encoder.out_channels + (self.map_encoder.out_channels if self.map_encoder else 0)
         self.head = ControlHead(features, config.k, config.head, config.hidden)

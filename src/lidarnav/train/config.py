@@ -5,6 +5,7 @@ here. Every variant of the paper is a field:
 
     head=deterministic|hybrid      map=true (navigation, route map) | false (LiDAR-only)
     backbone=fastlidarnet|pointnet|minknet      rotation_aug=false (the no-rotation ablation)
+    max_points=2048 (PointNet reads at most that many points of a scan; 0: all)
 
 `with_overrides(["lr=1e-3", "epochs=5"])` reads `key=value` pairs (values as JSON, else as
 strings; tuples as JSON lists or comma lists). `lidarnav train --config cpu --print-config`
@@ -43,6 +44,7 @@ class TrainConfig(PlainConfig):
     map: bool = True
     head: str = "hybrid"
     hidden: tuple[int, ...] = (256, 256)
+    max_points: int = 0
     # the samples
     voxel_size: float = 0.2
     maneuvers: tuple[str, ...] = ()

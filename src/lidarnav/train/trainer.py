@@ -144,7 +144,8 @@ def run_policy(model: torch.nn.Module, batch: dict, uses_map: bool, device: torc
 def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
     """The policy a run trains: the config's kind, K and spacing of the cache's labels."""
     return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
-                        spacing=prepare.labels.spacing, hidden=config.hidden)
+                        spacing=prepare.labels.spacing, hidden=config.hidden,
+                        max_points=config.max_points)
 
 
 # ---------------------------------------------------------------------------- the trainer
