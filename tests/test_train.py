@@ -191,6 +191,22 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(caches, tmp_path):
         Trainer(config.with_overrides(["lr=0.5"]), [train], [val], tmp_path / "b", progress=False)
 
 
+def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=1", "map=false"])
+    Trainer(config, [train], [val], tmp_path / "base", progress=False).fit()
+    start = _weights(tmp_path / "base" / BEST_FILE)
+    tuned = Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "max_yaw_deg=30", "seed=4"]),
+                    [train], [val], tmp_path / "tuned", progress=False)
+    assert all(torch.equal(v, start[k]) for k, v in tuned.policy.state_dict().items())
+    assert all(c.augmenter.config.max_yaw == pytest.approx(math.radians(30)) for c in tuned.train_caches)
+    with pytest.raises(ValueError, match="another policy"):
+        Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "head=deterministic"]),
+                [train], [val], tmp_path / "other", progress=False)
+    with pytest.raises(ValueError, match="max_yaw_deg"):
+        config.with_overrides(["max_yaw_deg=-1"])
+
+
 def test_bad_inputs(caches, tmp_path):
     train, val = caches
     with pytest.raises(ValueError, match="voxels"):

@@ -165,13 +165,15 @@ class Trainer:
         code_version()  # read now: checkpoints name the code this process started with, wherever HEAD moves
         augment = None
         if config.augment:
-            augment = AugmentConfig() if config.rotation_aug else AugmentConfig(max_yaw=0.0)
+            augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0)
         self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples)
         self.val_set, self.val_caches, val_prepare = open_samples(val, config, None, config.val_max_samples)
         if val_prepare != self.prepare:
             raise ValueError("the validation caches were prepared with other settings than the training caches")
         torch.manual_seed(config.seed)
         self.policy = Policy(policy_config(config, self.prepare))
+        if config.init:
+            self._start_from(config.init)
         self.model = distributed.wrap(self.policy, ctx)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas,
                                           weight_decay=config.weight_decay)
@@ -195,6 +197,14 @@ class Trainer:
         save_checkpoint(self._record(epoch=self.epoch, step=self.step, optimizer=self.optimizer.state_dict(),
                                      history=self.history, best_mae=self.best_mae, rng=torch.get_rng_state()),
                         self.out / RESUME_FILE)
+
+    def _start_from(self, path: str) -> None:
+        """Load a trained policy's weights (config.init); its policy must be this run's."""
+        record = read_checkpoint(path)
+        if PolicyConfig.from_dict(record["policy_config"]) != self.policy.config:
+            raise ValueError(f"init checkpoint {path} holds another policy ({record['policy_config']}) "
+                             f"than this run trains ({self.policy.config.to_dict()})")
+        self.policy.load_state_dict(record["state_dict"])
 
     def _resume(self) -> None:
         path = self.out / RESUME_FILE
