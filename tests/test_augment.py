@@ -8,22 +8,23 @@ import numpy as np
 import pytest
 import torch
 
-from lidarnav.data.augment import AugmentConfig, Augmenter, warp_map, yaw_correction
+from lidarnav.data.augment import AugmentConfig, Augmenter, shift_correction, warp_map, yaw_correction
 from lidarnav.data.routemap import ROUTE_CHANNEL, metres_to_pixels
 
 L = 20.0
 
 
-def drive_path(delta: float, road_curvature: float, step: float = 0.001) -> tuple[float, float, float]:
-    """Drive L metres with curvature road + yaw_correction(s), heading -delta to the road at (0, 0).
+def drive_path(delta: float, road_curvature: float, step: float = 0.001, offset: float = 0.0) -> tuple[float, float, float]:
+    """Drive L metres with curvature road + yaw_correction(s) + shift_correction(s), from (0, offset)
+    with heading -delta to the road.
 
     Exact circular-arc steps in world coordinates; the road is the x axis (straight) or the
     circle of radius R through the origin, tangent to x, centred at (0, R).
     """
-    x = y = 0.0
+    x, y = 0.0, offset
     heading = -delta
     s_grid = np.arange(0.0, L, step) + step / 2
-    kappa = road_curvature + yaw_correction(delta, s_grid, L)
+    kappa = road_curvature + yaw_correction(delta, s_grid, L) + shift_correction(offset, s_grid, L)
     for k in kappa:
         if abs(k) < 1e-12:
             x, y = x + step * math.cos(heading), y + step * math.sin(heading)
@@ -47,6 +48,16 @@ def test_correction_returns_to_centre_on_a_straight_road(delta):
     assert x == pytest.approx(L, abs=0.5)
     # without the correction the car ends far off the line
     assert abs(L * math.sin(delta)) > 0.5
+
+
+@pytest.mark.parametrize("offset", [1.0, -0.6])
+def test_shift_correction_returns_to_centre_on_a_straight_road(offset):
+    np.testing.assert_allclose(shift_correction(offset, np.array([0.0, 10.0, 20.0, 25.0]), L),
+                               [-6 * offset / L**2, 0.0, 6 * offset / L**2, 0.0])
+    x, y, heading = drive_path(0.0, 0.0, offset=offset)
+    assert abs(heading) < 1e-6 and abs(y) < 0.01 and x == pytest.approx(L, abs=0.1)
+    x, y, heading = drive_path(math.radians(8), 0.0, offset=offset)  # both corrections add up
+    assert abs(heading) < 1e-6 and abs(y) < 0.03
 
 
 @pytest.mark.parametrize("radius", [50.0, -80.0])
@@ -95,6 +106,17 @@ def test_augmenter_is_seeded_and_rotates_points():
     assert a["feats"][:, :3].norm(dim=1).max() == pytest.approx(float(src[:, :3].norm(dim=1).max()) * scale, rel=1e-5)
     np.testing.assert_array_equal(a["coords"].numpy(), np.floor(a["feats"][:, :3].numpy() / 0.2))
     assert len(a["feats"]) == 500
+
+
+def test_augmenter_shifts_points_sideways_with_the_correction():
+    aug = Augmenter(0.2, np.arange(10.0), config=AugmentConfig(scale=(1.0, 1.0), max_yaw=0.0, max_shift=1.5))
+    a = aug(sample(0, with_map=False), np.random.default_rng(3))
+    gen = np.random.default_rng(3)
+    gen.uniform(1.0, 1.0), gen.uniform(0.0, 0.0)
+    lateral = gen.uniform(-1.5, 1.5)
+    np.testing.assert_allclose(a["y"].numpy(), shift_correction(lateral, np.arange(10.0)), atol=1e-7)
+    src = sample(0)["feats"]
+    assert float(a["feats"][:, 1].mean()) == pytest.approx(float(src[:, 1].mean()) - lateral, abs=1e-4)
 
 
 def test_map_dropout_only_on_lane_stable_frames():

@@ -6,6 +6,10 @@ For each sample, in the sensor frame (x forward, y left, z up):
   noise, not a change of road geometry.
 - rotate the points about z by delta ~ U[-10, 10] deg and correct every label y_k so that the car
   returns to the centre line within L = 20 m (see `yaw_correction`).
+- optionally (max_shift > 0, not in the paper; off by default) shift the points sideways by
+  l ~ U[-max_shift, max_shift] m and correct the labels so that the car returns to the centre
+  line within L (see `shift_correction`): the offsets a lane keeper must learn to undo, which
+  the expert's logs hold only as small ones.
 - map (when present): rotate by the same delta plus N(0, pi/20) (GPS heading noise) and shift by
   N(0, 3 m) in x and y (GPS position noise); then, on lane-stable frames only, black out the whole
   map with p = 0.25 and, independently, remove the route channel with p = 0.25 (on a turn the
@@ -36,6 +40,7 @@ class AugmentConfig:
     scale: tuple[float, float] = (0.95, 1.05)
     max_yaw: float = math.radians(10.0)
     return_distance: float = 20.0
+    max_shift: float = 0.0
     map_shift_std: float = 3.0
     map_rotation_std: float = math.pi / 20
     map_blackout_p: float = 0.25
@@ -64,6 +69,18 @@ def yaw_correction(delta: float, offsets: np.ndarray, return_distance: float = 2
     s = np.asarray(offsets, dtype=np.float64)
     length = float(return_distance)
     return np.where(s <= length, delta * (4.0 / length - 6.0 * s / length**2), 0.0)
+
+
+def shift_correction(offset: float, offsets: np.ndarray, return_distance: float = 20.0) -> np.ndarray:
+    """Curvature (1/m) to add to the labels at distances `offsets` for a car `offset` m left of
+    the centre line, parallel to it (the scan shifted right by `offset`).
+
+    As in `yaw_correction`, with l(0) = offset and theta(0) = 0: theta(L) = l(L) = 0 gives
+    a = -6 l / L^2 and b = 12 l / L^3, so dy(s) = offset (12 s / L^3 - 6 / L^2) for s <= L, 0 beyond.
+    """
+    s = np.asarray(offsets, dtype=np.float64)
+    length = float(return_distance)
+    return np.where(s <= length, offset * (12.0 * s / length**3 - 6.0 / length**2), 0.0)
 
 
 def warp_map(image: np.ndarray, angle: float, shift: tuple[float, float], resolution: float) -> np.ndarray:
@@ -104,6 +121,7 @@ class Augmenter:
         cfg = self.config
         scale = rng.uniform(*cfg.scale)
         delta = rng.uniform(-cfg.max_yaw, cfg.max_yaw)
+        lateral = rng.uniform(-cfg.max_shift, cfg.max_shift) if cfg.max_shift > 0 else 0.0
         out = dict(sample)
 
         feats = sample["feats"].to(torch.float32).clone()
@@ -111,9 +129,12 @@ class Augmenter:
         rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float32) * scale
         feats[:, :2] = feats[:, :2] @ rot.T
         feats[:, 2] *= scale
+        feats[:, 1] -= lateral
         out["coords"], out["feats"], _ = voxelize(feats, self.voxel_size)
 
         y = np.asarray(sample["y"], dtype=np.float64) + yaw_correction(delta, self.offsets, cfg.return_distance)
+        if lateral:
+            y += shift_correction(lateral, self.offsets, cfg.return_distance)
         out["y"] = torch.as_tensor(y, dtype=torch.float32)
 
         if "map" in sample:
@@ -121,7 +142,7 @@ class Augmenter:
                 raise ValueError("a sample has a map but the Augmenter was given no map_resolution")
             angle = delta + rng.normal(0.0, cfg.map_rotation_std)
             shift = rng.normal(0.0, cfg.map_shift_std, size=2)
-            image = warp_map(np.asarray(sample["map"]), angle, (shift[0], shift[1]), self.map_resolution)
+            image = warp_map(np.asarray(sample["map"]), angle, (shift[0], shift[1] - lateral), self.map_resolution)
             blackout, drop_route = rng.random(2) < (cfg.map_blackout_p, cfg.route_drop_p)
             if int(sample["maneuver"]) == LANE_STABLE:
                 if blackout:

@@ -5,7 +5,8 @@ here. Every variant of the paper is a field:
 
     head=deterministic|hybrid      map=true (navigation, route map) | false (LiDAR-only)
     backbone=fastlidarnet|pointnet|minknet      rotation_aug=false (the no-rotation ablation)
-    max_yaw_deg=30 (a wider rotation augmentation)    init=CKPT (start from a trained policy)
+    max_yaw_deg=30 (a wider rotation augmentation)    max_shift_m=1 (lateral shift augmentation)
+    init=CKPT (start from a trained policy)
     max_points=2048 (PointNet reads at most that many points of a scan; 0: all)
 
 `with_overrides(["lr=1e-3", "epochs=5"])` reads `key=value` pairs (values as JSON, else as
@@ -39,7 +40,8 @@ class TrainConfig(PlainConfig):
     spaced over the caches (consecutive 10 Hz frames are nearly alike). The learning rate decays
     from lr to 0 along a cosine over all steps. threads 0 leaves torch's default.
     max_yaw_deg: the range of the rotation augmentation (the paper's +-10 deg), unless
-    rotation_aug is off. init: a policy checkpoint whose weights start the run (fine-tuning; its
+    rotation_aug is off. max_shift_m > 0 adds a lateral shift augmentation (not the paper's;
+    data/augment.py). init: a policy checkpoint whose weights start the run (fine-tuning; its
     policy must be the one the run trains).
     """
 
@@ -55,6 +57,7 @@ class TrainConfig(PlainConfig):
     augment: bool = True
     rotation_aug: bool = True
     max_yaw_deg: float = 10.0
+    max_shift_m: float = 0.0
     max_samples: int = 0
     # the optimisation
     init: str = ""
@@ -101,8 +104,8 @@ class TrainConfig(PlainConfig):
             problems.append("epochs, batch sizes and log_every must be >= 1")
         if not self.lr > 0 or self.weight_decay < 0 or self.grad_clip < 0 or not self.voxel_size > 0:
             problems.append("lr and voxel_size must be > 0; weight_decay and grad_clip >= 0")
-        if not 0 <= self.max_yaw_deg <= 90:
-            problems.append("max_yaw_deg must be in [0, 90]")
+        if not 0 <= self.max_yaw_deg <= 90 or not 0 <= self.max_shift_m <= 5:
+            problems.append("max_yaw_deg must be in [0, 90] and max_shift_m in [0, 5]")
         if min(self.max_samples, self.val_max_samples, self.workers, self.threads) < 0:
             problems.append("sample limits, workers and threads must be >= 0")
         if problems:

@@ -165,7 +165,8 @@ class Trainer:
         code_version()  # read now: checkpoints name the code this process started with, wherever HEAD moves
         augment = None
         if config.augment:
-            augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0)
+            augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0,
+                                    max_shift=config.max_shift_m)
         self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples)
         self.val_set, self.val_caches, val_prepare = open_samples(val, config, None, config.val_max_samples)
         if val_prepare != self.prepare:
