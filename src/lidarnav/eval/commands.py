@@ -31,7 +31,7 @@ from lidarnav.eval.report import lane_table, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import write_json
-from lidarnav.sim.faults import FaultConfig
+from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
 
 FUSIONS = ("none", "uniform", "evidential")
@@ -233,7 +233,8 @@ def throughput_line(data: dict) -> str:
 def _drive(args: argparse.Namespace) -> int:
     scenarios = [s for f in args.failures
                  for s in suite_scenarios(args.suite, args.seeds,
-                                          FaultConfig(frames=args.failure_frames) if f == "every50m" else None,
+                                          FaultConfig(tuple(args.failure_kinds), frames=args.failure_frames)
+                                          if f == "every50m" else None,
                                           args.lane_m)]
     seen, unique = set(), []
     for s in scenarios:  # recovery ignores the failure setting: run it once
@@ -292,6 +293,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
     p.add_argument("--failure-frames", type=int, default=FaultConfig.frames, metavar="N",
                    help="frames each LiDAR failure lasts (default %(default)s)")
+    p.add_argument("--failure-kinds", nargs="+", choices=FAULT_KINDS, default=list(FAULT_KINDS), metavar="KIND",
+                   help=f"the failures drawn from ({', '.join(FAULT_KINDS)}; default all)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default %(default)s)")
     p.add_argument("--lane-m", type=float, default=500.0, help="metres per lane-stable run (default %(default)s)")
     p.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,

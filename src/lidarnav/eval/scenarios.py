@@ -144,11 +144,16 @@ def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list
 
 def failure_tag(faults: FaultConfig | None) -> str:
     """How a run's LiDAR failures are named in scenarios and tables: none, every50m, every50m-10f
-    (the failure length in frames, when it is not the default)."""
+    (the failure length in frames, when it is not the default), every50m-blackout (the kinds,
+    when not all)."""
     if faults is None:
         return "none"
     tag = f"every{faults.every_m:g}m"
-    return tag if faults.frames == FaultConfig.frames else f"{tag}-{faults.frames}f"
+    if faults.frames != FaultConfig.frames:
+        tag += f"-{faults.frames}f"
+    if set(faults.kinds) != set(FaultConfig.kinds):
+        tag += "-" + "+".join(faults.kinds)
+    return tag
 
 
 def lane_scenarios(seeds: int, faults: FaultConfig | None, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
