@@ -60,5 +60,5 @@ def test_failure_tags_name_the_length_when_it_is_not_the_default():
     long = next(lane_scenarios(1, FaultConfig(frames=10)))
     assert long.loop.faults.frames == 10 and "every50m-10f" in long.name
     assert failure_tag(FaultConfig(kinds=("blackout",), frames=10)) == "every50m-10f-blackout"
-    assert failure_tag(FaultConfig(kinds=("sector", "noise"))) == "every50m-sector+noise"
+    assert failure_tag(FaultConfig(kinds=("sector", "noise"))) == "every50m-noise+sector"  # a set, in one order
     assert failure_tag(FaultConfig(kinds=("sector", "noise", "frozen", "blackout"))) == "every50m"

@@ -151,7 +151,7 @@ def failure_tag(faults: FaultConfig | None) -> str:
     tag = f"every{faults.every_m:g}m"
     if faults.frames != FaultConfig.frames:
         tag += f"-{faults.frames}f"
-    if set(faults.kinds) != set(FaultConfig.kinds):
+    if faults.kinds != FaultConfig.kinds:
         tag += "-" + "+".join(faults.kinds)
     return tag
 

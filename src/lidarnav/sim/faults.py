@@ -24,7 +24,11 @@ FAULT_KINDS = ("blackout", "frozen", "noise", "sector")
 
 @dataclass(frozen=True)
 class FaultConfig:
-    """Which failures, how often (m) and for how long (frames), and how strong (`scan`)."""
+    """Which failures, how often (m) and for how long (frames), and how strong (`scan`).
+
+    `kinds` is a set: it is kept in FAULT_KINDS order (the failures are drawn by index), so equal
+    sets give the same failures and the same scenario tag.
+    """
 
     kinds: tuple[str, ...] = FAULT_KINDS
     every_m: float = 50.0
@@ -35,6 +39,7 @@ class FaultConfig:
         unknown = set(self.kinds) - set(FAULT_KINDS)
         if not self.kinds or unknown:
             raise ValueError(f"fault kinds must be a non-empty subset of {FAULT_KINDS}, got {self.kinds}")
+        object.__setattr__(self, "kinds", tuple(k for k in FAULT_KINDS if k in self.kinds))
         if not self.every_m > 0 or self.frames < 1:
             raise ValueError(f"invalid fault configuration: {self}")
 
