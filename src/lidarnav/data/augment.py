@@ -132,9 +132,8 @@ class Augmenter:
         feats[:, 1] -= lateral
         out["coords"], out["feats"], _ = voxelize(feats, self.voxel_size)
 
-        y = np.asarray(sample["y"], dtype=np.float64) + yaw_correction(delta, self.offsets, cfg.return_distance)
-        if lateral:
-            y += shift_correction(lateral, self.offsets, cfg.return_distance)
+        y = (np.asarray(sample["y"], dtype=np.float64) + yaw_correction(delta, self.offsets, cfg.return_distance)
+             + shift_correction(lateral, self.offsets, cfg.return_distance))
         out["y"] = torch.as_tensor(y, dtype=torch.float32)
 
         if "map" in sample:
