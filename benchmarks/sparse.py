@@ -36,13 +36,15 @@ def load_scan(path: Path) -> torch.Tensor:
     return filter_points(read_scan(path))
 
 
-def timed(fn, repeats: int) -> dict:
-    """Median and min wall time (ms) of `fn` over `repeats` runs after one warm-up."""
-    fn()
+def timed(fn, repeats: int, setup=lambda: ()) -> dict:
+    """Median and min wall time (ms) of fn(*setup()) over `repeats` runs after one warm-up; the
+    setup is not timed."""
+    fn(*setup())
     times = []
     for _ in range(repeats):
+        args = setup()
         start = time.perf_counter()
-        fn()
+        fn(*args)
         times.append((time.perf_counter() - start) * 1e3)
     return {"median_ms": statistics.median(times), "min_ms": min(times), "runs": repeats}
 
@@ -73,15 +75,29 @@ def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> 
     """Kernel-map time and voxels of every level, and the time of every layer with warm maps."""
     rows = []
     x = to_input(points)
-    # each level's index work, timed from a fresh tensor of that level's sites
+    # each level's own index work. A 3x3x3 map is read off the next coarser grid's (MapCache), so
+    # it is timed in a fresh pass with the grids down to that one and its map built; the strided
+    # map from a fresh tensor of the level's sites (its coarse grid included)
     cache_src = to_input(points)
     build_maps(cache_src)
     stride = 1
     for level in range(4):
         coords = cache_src.maps.coords(stride)
-        fresh = lambda: sparse.SparseTensor(torch.zeros(len(coords), 1), coords, stride=stride)  # noqa: E731
-        t_subm = timed(lambda: ready(fresh().maps.submanifold(stride, 3, 1)), repeats)
-        t_down = timed(lambda: ready(fresh().maps.downsample(stride, 2, 2)[1]), repeats)
+
+        def coarser_built(stride=stride):
+            x = to_input(points)
+            s = 1
+            while s <= stride:
+                x.maps.downsample(s, 2, 2)
+                s *= 2
+            x.maps.submanifold(2 * stride, 3, 1)
+            return (x.maps,)
+
+        def fresh(stride=stride, coords=coords):
+            return (sparse.SparseTensor(torch.zeros(len(coords), 1), coords, stride=stride).maps,)
+
+        t_subm = timed(lambda maps: ready(maps.submanifold(stride, 3, 1)), repeats, coarser_built)
+        t_down = timed(lambda maps: ready(maps.downsample(stride, 2, 2)[1]), repeats, fresh)
         kmap = cache_src.maps.submanifold(stride, 3, 1)
         rows.append({
             "level": level, "stride": stride, "voxels": len(coords),

@@ -221,3 +221,20 @@ def test_offsets_follow_itertools_order():
     assert kernel_offsets(3)[1] == (-1, -1, 0)
     assert kernel_offsets(3)[13] == (0, 0, 0)
     assert kernel_offsets(2) == [tuple(a) for a in itertools.product(range(2), repeat=3)]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_coarse_grid_lookup_equals_search(seed, monkeypatch):
+    """3x3x3 maps read off the coarser grids (down to one site) equal maps found by search, pair
+    for pair and in the same order, on unsorted, batched sites with negative coordinates."""
+    gen = torch.Generator().manual_seed(seed)
+    x = random_tensor(gen, 3, 12, (0.03, 0.2, 0.5, 0.9)[seed], 1)
+    coords = x.coords.clone()
+    coords[:, 1:] -= 5
+    searched = SparseTensor(x.feats, coords).maps.submanifold(1, 3, 1)
+    monkeypatch.setattr("lidarnav.sparse.tensor.SEARCH_BELOW", 1)
+    maps = SparseTensor(x.feats, coords).maps
+    looked_up = maps.submanifold(1, 3, 1)
+    assert ("half", 2, 3, 1) in maps._store  # the coarser grid's table was used
+    for a, b in zip(searched.in_idx + searched.out_idx, looked_up.in_idx + looked_up.out_idx):
+        assert torch.equal(a, b)

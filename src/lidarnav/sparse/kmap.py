@@ -7,6 +7,7 @@ loop over voxels. Offsets follow ``itertools.product(range(k), repeat=3)``: offs
 
 from __future__ import annotations
 
+import functools
 import itertools
 import warnings
 from dataclasses import dataclass, field
@@ -173,14 +174,21 @@ def lookup(sorted_keys: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
 
 
 def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> KernelMap:
-    """Map of a submanifold conv over sites with sorted unique `keys`: output p reads input p + o.
+    """Map of a submanifold conv over sites with sorted unique `keys`, found by search."""
+    return map_from_half(search_half(keys, packer, kernel_size, dilation), kernel_size)
 
-    Offsets o and -o have mirrored pairs, so only half the kernel is searched: the columns
-    (ox, oy) > (0, 0) and, in a site's own column, the offsets above it. Offsets sharing (ox, oy)
-    are consecutive keys (z is the fastest digit), so one search per column finds the window of
-    2r + 1 slots where all of its z offsets can only be, and one pass per slot checks every column
-    and z offset at once: a 3x3x3 kernel costs one search of 4n keys and a dozen element-wise
-    passes, whatever the number of sites.
+
+def search_half(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> torch.Tensor:
+    """Half table of a submanifold conv over sites with sorted unique `keys`: [H, n] int32, row j
+    the input row that each site reads at offset centre + 1 + j, or n where there is none
+    (H = (k^3 - 1) / 2). n is one past the last row: the empty slot of every table built on it.
+
+    Offsets o and -o have mirrored pairs, so only the offsets after the centre are searched: the
+    columns (ox, oy) > (0, 0) and, in a site's own column, the offsets above it. Offsets sharing
+    (ox, oy) are consecutive keys (z is the fastest digit), so one search per column finds the
+    window of 2r + 1 slots where all of its z offsets can only be, and one pass per slot checks
+    every column and z offset at once: a 3x3x3 kernel costs one search of 4n keys and a dozen
+    element-wise passes, whatever the number of sites.
     """
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
@@ -189,24 +197,17 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
     r = (k - 1) // 2
     volume = k**3
     dev = keys.device
-    in_idx: list[torch.Tensor] = [_empty_index(dev) for _ in range(volume)]
-    out_idx: list[torch.Tensor] = [_empty_index(dev) for _ in range(volume)]
-    centre = volume // 2
-    rows = torch.arange(n, device=dev)
-    in_idx[centre] = rows
-    out_idx[centre] = rows
     if n == 0 or r == 0:
-        return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
-
+        return torch.full((volume // 2, n), n, dtype=torch.int32, device=dev)
     reach = r * dilation
     oz = torch.tensor([(iz - r) * dilation for iz in range(k)], dtype=keys.dtype, device=dev)
     columns = [(ax, ay) for ax, ay in itertools.product(range(k), repeat=2) if (ax - r, ay - r) > (0, 0)]
     shift = torch.tensor([packer.delta(((ax - r) * dilation, (ay - r) * dilation, 0)) for ax, ay in columns],
                          dtype=keys.dtype, device=dev)
-    # int32 rows through the search (half the memory traffic); the map keeps int64
+    # int32 rows through the search (half the memory traffic)
     base = keys + shift[:, None]  # [columns, n]: each site's key moved to the column
     start = torch.searchsorted(keys, base - reach, out_int32=True)
-    found = torch.full((k, len(columns), n), -1, dtype=torch.int32, device=dev)
+    found = torch.full((k, len(columns), n), n, dtype=torch.int32, device=dev)
     # keys are unique sorted integers, so slot m of a window holds a key >= base - reach + m: it
     # can only be offsets oz >= m - reach, those from index ceil(m / dilation) on
     for m in range(2 * reach + 1):
@@ -214,26 +215,105 @@ def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, d
         cand = (start + m).clamp_(max=n - 1)
         diff = keys.index_select(0, cand.view(-1)).view_as(cand) - base
         found[lo:] = torch.where(diff == oz[lo:, None, None], cand, found[lo:])
-    own = torch.full((r, n), -1, dtype=torch.int32, device=dev)  # (0, 0, oz > 0): a later row
+    own = torch.full((r, n), n, dtype=torch.int32, device=dev)  # (0, 0, oz > 0): a later row
     rows32 = torch.arange(n, dtype=torch.int32, device=dev)
     for m in range(1, reach + 1):
         lo = -(-m // dilation) - 1
         cand = (rows32 + m).clamp_(max=n - 1)
         own[lo:] = torch.where(keys.index_select(0, cand) - keys == oz[r + 1 + lo:, None], cand, own[lo:])
-    searched = [(ax * k + ay) * k + iz for ax, ay in columns for iz in range(k)]
-    searched += [(r * k + r) * k + iz for iz in range(r + 1, k)]
-    table = torch.cat([found.transpose(0, 1).reshape(-1, n), own])  # [searched, n] input row or -1
-    # compact all searched offsets at once: (offset, site) pairs in offset-major order
-    flat = (table >= 0).view(-1).nonzero().squeeze(1)
-    bounds = torch.searchsorted(flat, torch.arange(len(searched) + 1, device=dev) * n)
+    # index order: the own column (ox, oy) = (0, 0) first, then the columns in itertools order
+    return torch.cat([own, found.transpose(0, 1).reshape(-1, n)])
+
+
+def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
+    """The KernelMap of a submanifold half table (see search_half): its pairs and their mirrors."""
+    volume = kernel_size**3
+    centre = volume // 2
+    n = half.shape[1]
+    dev = half.device
+    in_idx: list[torch.Tensor] = [_empty_index(dev) for _ in range(volume)]
+    out_idx: list[torch.Tensor] = [_empty_index(dev) for _ in range(volume)]
+    in_idx[centre] = out_idx[centre] = torch.arange(n, device=dev)
+    if n == 0 or centre == 0:
+        return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
+    # compact all offsets at once: (offset, site) pairs in offset-major order
+    flat = (half < n).view(-1).nonzero().squeeze(1)
+    bounds = torch.searchsorted(flat, torch.arange(centre + 1, device=dev) * n)
     counts = bounds.diff().tolist()
     sites = flat.remainder(n)
-    nbrs = table.view(-1).index_select(0, flat).to(torch.int64)
-    for fwd, sel, nbr in zip(searched, sites.split(counts), nbrs.split(counts)):
+    nbrs = half.view(-1).index_select(0, flat).to(torch.int64)
+    for j, (sel, nbr) in enumerate(zip(sites.split(counts), nbrs.split(counts))):
+        fwd = centre + 1 + j
         back = volume - 1 - fwd  # the mirrored offset -o
         out_idx[fwd], in_idx[fwd] = sel, nbr
         out_idx[back], in_idx[back] = nbr, sel
     return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
+
+
+def neighbour_table(half: torch.Tensor) -> torch.Tensor:
+    """The full table [k^3, n] int32 of a half table: the input row each site reads at every
+    offset, n where there is none."""
+    h, n = half.shape
+    sites = torch.arange(n, dtype=torch.int32, device=half.device)
+    # mirrors: site s reads half[j, s] at offset centre + 1 + j, so half[j, s] reads s at offset
+    # centre - 1 - j; absent pairs write to the spare column n
+    back = torch.full((h, n + 1), n, dtype=torch.int32, device=half.device)
+    back.scatter_(1, half.long(), sites.expand(h, n))
+    return torch.cat([back[:, :n].flip(0), sites[None], half])
+
+
+# Child codes of the 2 x 2 x 2 blocks of the stride-2 grid: bit 2 x, bit 1 y, bit 0 z (odd
+# coordinate); the code of a fine site is also its offset in a kernel-2 stride-2 conv.
+def child_codes(coords: torch.Tensor) -> torch.Tensor:
+    """Code (x & 1) * 4 + (y & 1) * 2 + (z & 1) of sites [N, 4], int32 (two's complement & is the
+    floor remainder, also below zero)."""
+    odd = coords[:, 1:] & 1
+    return odd[:, 0] * 4 + odd[:, 1] * 2 + odd[:, 2]
+
+
+def child_table(codes: torch.Tensor, parent: torch.Tensor, n_parent: int) -> torch.Tensor:
+    """[n_parent + 1, 8] int32: the fine row in each child slot of each coarse site, n (the
+    number of fine sites) where empty; the extra last row is empty, for the coarse sentinel."""
+    n = codes.numel()
+    table = torch.full(((n_parent + 1) * 8,), n, dtype=torch.int32, device=codes.device)
+    table[parent * 8 + codes] = torch.arange(n, dtype=torch.int32, device=codes.device)
+    return table.view(n_parent + 1, 8)
+
+
+@functools.lru_cache(maxsize=None)
+def _parent_lookup(device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """For the 13 offsets o after the centre of a 3x3x3 kernel and the 8 child codes c: the
+    coarse-grid offset q = floor((c + o) / 2) as an index of the 3x3x3 kernel, and the child code
+    of (c + o) mod 2 there (per axis); [13 * 8] each, offset-major."""
+    parents, slots = [], []
+    for o in kernel_offsets(3)[14:]:
+        for c in range(8):
+            t = [((c >> (2 - a)) & 1) + o[a] for a in range(3)]
+            q = [v // 2 + 1 for v in t]
+            parents.append((q[0] * 3 + q[1]) * 3 + q[2])
+            slots.append((t[0] % 2) * 4 + (t[1] % 2) * 2 + t[2] % 2)
+    return (torch.tensor(parents, dtype=torch.int32, device=device),
+            torch.tensor(slots, dtype=torch.int32, device=device))
+
+
+def half_from_parent(codes: torch.Tensor, parent: torch.Tensor, children: torch.Tensor,
+                     parent_table: torch.Tensor) -> torch.Tensor:
+    """Half table of a 3x3x3 submanifold conv read off the stride-2 grid's, with no search.
+
+    The neighbour of fine site s at offset o lies in the coarse site parent(s) + q, in the child
+    slot of (c + o) mod 2, where c is the child code of s and q = floor((c + o) / 2) per axis: so
+    it is children[parent_table[q, parent(s)], slot], one gather in each table (the sentinels
+    lead to the empty row of `children`, and so to the fine sentinel).
+    codes, parent: [n] child code and coarse row of each fine site (int32); children: the
+    child_table; parent_table: the coarse grid's neighbour_table.
+    """
+    n, n_parent = codes.numel(), parent_table.shape[1]
+    q, slot = _parent_lookup(codes.device)
+    # all lookups are flat gathers (a gather along the inner dim of a [13, 8] table is far slower)
+    pick = (torch.arange(0, 13 * 8, 8, dtype=torch.int32, device=codes.device)[:, None] + codes).view(-1)
+    rows = (q * n_parent).index_select(0, pick).view(13, n).add_(parent)
+    coarse = parent_table.view(-1).index_select(0, rows.view(-1))
+    return children.view(-1).index_select(0, coarse.mul_(8).add_(slot.index_select(0, pick))).view(13, n)
 
 
 def strided_map(

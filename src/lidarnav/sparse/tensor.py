@@ -7,7 +7,12 @@ from typing import Sequence
 import torch
 
 from .coords import CoordPacker, coarse_keys
-from .kmap import KernelMap, strided_map, submanifold_map
+from .kmap import (
+    KernelMap, child_codes, child_table, half_from_parent, map_from_half, neighbour_table, search_half, strided_map,
+)
+
+# Submanifold 3x3x3 maps of grids with fewer sites are searched instead of read off the coarser grid.
+SEARCH_BELOW = 512
 
 
 class MapCache:
@@ -46,28 +51,80 @@ class MapCache:
         key = ("subm", stride, kernel_size, dilation)
         kmap = self._store.get(key)
         if kmap is None:
-            packer, keys, order = self._keys(stride)
-            kmap = submanifold_map(keys, packer, kernel_size, dilation)
-            if order is not None:  # back from sorted rows to the tensor's rows
-                kmap = KernelMap(
-                    kmap.n_in, kmap.n_out, kmap.kernel_volume,
-                    [order[t] for t in kmap.in_idx], [order[t] for t in kmap.out_idx], kmap.identity,
-                )
+            kmap = map_from_half(self._half(stride, kernel_size, dilation), kernel_size)
             self._store[key] = kmap
         return kmap
+
+    def _half(self, stride: int, kernel_size: int, dilation: int) -> torch.Tensor:
+        """Half table of a submanifold map in the tensor's rows (kmap.search_half); cached.
+
+        A 3x3x3 map of a grid with at least SEARCH_BELOW sites is read off the stride-2 grid's
+        neighbour table (kmap.half_from_parent), built the same way in turn; smaller grids, and
+        those whose stride-2 grid is no smaller, are searched."""
+        key = ("half", stride, kernel_size, dilation)
+        half = self._store.get(key)
+        if half is None:
+            packer, keys, order = self._keys(stride)
+            n = keys.numel()
+            # the coarse grid must be smaller, or the recursion would not end
+            if (kernel_size, dilation) == (3, 1) and n >= SEARCH_BELOW and self._coarsens(stride):
+                codes, parent, children = self._children(stride)
+                half = half_from_parent(codes, parent, children, self._table(2 * stride))
+            else:
+                half = search_half(keys, packer, kernel_size, dilation)
+                if order is not None:  # from sorted rows back to the tensor's rows (n stays n)
+                    rows = torch.cat([order.to(torch.int32), order.new_full((1,), n, dtype=torch.int32)])
+                    half = torch.empty_like(half).index_copy_(1, order, rows[half.long()])
+            self._store[key] = half
+        return half
+
+    def _table(self, stride: int) -> torch.Tensor:
+        """Neighbour table of the 3x3x3 submanifold map of this grid (kmap.neighbour_table); cached."""
+        key = ("table", stride)
+        table = self._store.get(key)
+        if table is None:
+            table = neighbour_table(self._half(stride, 3, 1))
+            self._store[key] = table
+        return table
+
+    def _coarse(self, stride: int, factor: int) -> torch.Tensor:
+        """The coarse row of every site on the stride * factor grid, whose coords and keys this
+        stores; cached."""
+        key = ("parent", stride, factor)
+        parent = self._store.get(key)
+        if parent is None:
+            packer, _, _ = self._keys(stride)
+            coarse_packer, keys, coarse, parent = coarse_keys(self.coords(stride), packer, factor)
+            self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
+            self.set_coords(stride * factor, coarse)
+            self._store[key] = parent
+        return parent
+
+    def _coarsens(self, stride: int) -> bool:
+        """Whether the stride-2 grid has fewer sites (so a recursion over coarser grids ends)."""
+        self._coarse(stride, 2)
+        return len(self.coords(2 * stride)) < len(self.coords(stride))
+
+    def _children(self, stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Child codes, coarse rows and the stride-2 grid's child table (kmap.child_table); cached."""
+        key = ("children", stride)
+        entry = self._store.get(key)
+        if entry is None:
+            parent = self._coarse(stride, 2).to(torch.int32)
+            codes = child_codes(self.coords(stride))
+            entry = (codes, parent, child_table(codes, parent, len(self.coords(2 * stride))))
+            self._store[key] = entry
+        return entry
 
     def downsample(self, stride: int, kernel_size: int, factor: int) -> tuple[torch.Tensor, KernelMap]:
         """Coarse coords (at stride * factor) and the map of a strided conv from `stride`."""
         key = ("down", stride, kernel_size, factor)
         entry = self._store.get(key)
         if entry is None:
-            fine = self.coords(stride)
-            packer, _, _ = self._keys(stride)
-            coarse_packer, keys, coarse, inverse = coarse_keys(fine, packer, factor)
-            self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
-            self.set_coords(stride * factor, coarse)
+            parent = self._coarse(stride, factor)
             packer, keys, _ = self._keys(stride * factor)
-            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, inverse, kernel_size, factor))
+            fine = self.coords(stride)
+            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, parent, kernel_size, factor))
             self._store[key] = entry
         return entry
 
