@@ -238,3 +238,26 @@ def test_coarse_grid_lookup_equals_search(seed, monkeypatch):
     assert ("half", 2, 3, 1) in maps._store  # the coarser grid's table was used
     for a, b in zip(searched.in_idx + searched.out_idx, looked_up.in_idx + looked_up.out_idx):
         assert torch.equal(a, b)
+
+
+def test_offset_by_offset_scatter_equals_sparse_matmul(monkeypatch):
+    """The deterministic CUDA scatter (set_deterministic), run here on CPU, adds the same sums."""
+    gen = torch.Generator().manual_seed(8)
+    x = random_tensor(gen, 2, 10, 0.3, 3)
+    convs = [SubMConv3d(3, 4), SparseConv3d(4, 5, 3), SparseInverseConv3d(5, 2, 3)]
+
+    def run():
+        feats = x.feats.detach().clone().requires_grad_()
+        y = SparseTensor(feats, x.coords)
+        for c in convs:
+            y = c(y)
+        y.feats.square().sum().backward()
+        grads = [c.weight.grad.clone() for c in convs]
+        for c in convs:
+            c.weight.grad = None
+        return [y.feats.detach(), feats.grad] + grads
+
+    reference = run()
+    monkeypatch.setattr("lidarnav.sparse.conv._per_offset", lambda device: True)
+    for a, b in zip(run(), reference):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)

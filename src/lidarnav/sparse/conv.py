@@ -76,11 +76,12 @@ def _bucket_gemm(rows: torch.Tensor, weight: torch.Tensor, plan: ExecPlan, trans
     """Buffer [P, C] of every pair's product: rows of bucket g times weight[offset] (or its transpose)."""
     cols = weight.shape[1] if transpose else weight.shape[2]
     buf = _workspace.get("products", plan.rows, cols, rows)
-    for offsets, start, g, m in plan.buckets:
-        w = weight[offsets]
+    weights = weight.index_select(0, plan.offsets)
+    if transpose:
+        weights = weights.transpose(1, 2)
+    for first, g, start, m in plan.buckets:
         stop = start + g * m
-        torch.bmm(rows[start:stop].view(g, m, -1), w.transpose(1, 2) if transpose else w,
-                  out=buf[start:stop].view(g, m, cols))
+        torch.bmm(rows[start:stop].view(g, m, -1), weights[first:first + g], out=buf[start:stop].view(g, m, cols))
     return buf
 
 
@@ -93,10 +94,8 @@ def _scatter_add(out: torch.Tensor, buf: torch.Tensor, kmap: KernelMap, plan: Ex
     if not _per_offset(buf.device):
         return out.addmm_(plan.scatter(to_input, buf.dtype), buf)
     dst = kmap.in_idx if to_input else kmap.out_idx
-    for (offsets, start, _, m), counts in zip(plan.buckets, plan.counts):
-        for row, (i, count) in enumerate(zip(offsets.tolist(), counts)):
-            first = start + row * m
-            out.index_add_(0, dst[i], buf[first:first + count])
+    for i, start, count in plan.segments:
+        out.index_add_(0, dst[i], buf[start:start + count])
     return out
 
 
@@ -147,9 +146,11 @@ def _conv_backward(x, weight, kmap, grad_out, need_x: bool, need_w: bool):
             grad_w[kmap.identity] = _pair_products(x[None], grad_out[None])[0]
         if plan is not None:
             x_rows = _gather(x, plan.take_in, "rows")
-            for offsets, start, g, m in plan.buckets:
-                stop = start + g * m
-                grad_w[offsets] = _pair_products(x_rows[start:stop].view(g, m, -1), g_rows[start:stop].view(g, m, -1))
+            per_offset = [
+                _pair_products(x_rows[start:start + g * m].view(g, m, -1), g_rows[start:start + g * m].view(g, m, -1))
+                for _, g, start, m in plan.buckets
+            ]
+            grad_w.index_copy_(0, plan.offsets, torch.cat(per_offset))
     return grad_x, grad_w
 
 

@@ -40,14 +40,16 @@ class ExecPlan:
     """How a conv with this map runs: offsets (all but the identity) bucketed by pair count, each
     bucket's pairs laid out in one buffer of P rows, [G, M] per bucket (M a multiple of CHUNK).
 
-    Forward: gather input rows `take_in`, one bmm per bucket, then one sparse matmul adds every
-    buffer row into its output row. The input gradient is the same with roles swapped. Padding
-    rows gather row 0 of the input (harmless: never scattered) and the zero row n_out of a padded
+    Forward: gather input rows `take_in`, gather the weights of `offsets` (one index_select, so
+    that each bucket's are a slice), one bmm per bucket, then one sparse matmul adds every buffer
+    row into its output row. The input gradient is the same with roles swapped. Padding rows
+    gather row 0 of the input (harmless: never scattered) and the zero row n_out of a padded
     output gradient (so they add nothing to the weight gradient).
     """
 
-    buckets: list[tuple[torch.Tensor, int, int, int]]  # (offsets [G], start row, G, M)
-    counts: list[list[int]]  # real pairs per offset of each bucket
+    offsets: torch.Tensor  # [O] the offsets in buffer order
+    buckets: list[tuple[int, int, int, int]]  # (first offset's place in `offsets`, G, start row, M)
+    segments: list[tuple[int, int, int]]  # per offset in buffer order: (offset, start row, pairs)
     take_in: torch.Tensor  # [P] input rows
     take_out: torch.Tensor  # [P] output rows, padding -> n_out
     pairs: int  # buffer rows that hold a pair (the rest is padding)
@@ -140,21 +142,22 @@ class KernelMap:
         widest = max(sizes)
         pad_in = torch.zeros(widest, dtype=torch.int64, device=dev)
         pad_out = torch.full((widest,), self.n_out, dtype=torch.int64, device=dev)
-        take_in, take_out, buckets = [], [], []
+        take_in, take_out, buckets, segments = [], [], [], []
         start = 0
         for group, m in zip(groups, sizes):
-            buckets.append((torch.tensor(group, device=dev), start, len(group), m))
+            buckets.append((len(segments), len(group), start, m))
             for i in group:
                 take_in += [self.in_idx[i], pad_in[: m - counts[i]]]
                 take_out += [self.out_idx[i], pad_out[: m - counts[i]]]
-            start += len(group) * m
-        take_out = torch.cat(take_out)
+                segments.append((i, start, counts[i]))
+                start += m
         self._plan = ExecPlan(
+            offsets=torch.tensor(order, device=dev),
             buckets=buckets,
-            counts=[[counts[i] for i in group] for group in groups],
+            segments=segments,
             take_in=torch.cat(take_in),
-            take_out=take_out,
-            pairs=sum(counts[i] for group in groups for i in group),
+            take_out=torch.cat(take_out),
+            pairs=sum(counts[i] for i in order),
             n_in=self.n_in,
             n_out=self.n_out,
         )
