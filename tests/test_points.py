@@ -58,6 +58,9 @@ def test_filter_drops_near_and_non_finite_points():
     pts = np.array([[2.9, 0, 0, 1], [3.0, 0, 0, 1], [0, 2, 2.3, 1], [np.nan, 9, 0, 1], [9, 9, 9, np.inf], [-5, 0, 0, 0.5]], np.float32)
     kept = filter_points(pts)
     np.testing.assert_array_equal(kept.numpy(), pts[[1, 2, 5]])  # |(0, 2, 2.3)| = 3.05 m
+    np.testing.assert_array_equal(filter_points(pts[:, :3]).numpy(), pts[[1, 2, 4, 5], :3])  # x y z only
+    extra = np.concatenate([pts, np.array([[0], [0], [np.nan], [0], [0], [-np.inf]], np.float32)], 1)
+    np.testing.assert_array_equal(filter_points(extra).numpy(), extra[[1]])  # every column is checked
     coords, feats = prepare_points(np.zeros((0, 4), np.float32))
     assert coords.shape == (0, 3) and feats.shape == (0, 4)
     with pytest.raises(ValueError, match="x y z"):

@@ -23,9 +23,14 @@ def filter_points(points: np.ndarray | torch.Tensor, min_range: float = MIN_RANG
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must be [N, C >= 3] with x y z first, got shape {tuple(pts.shape)}")
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
-    # squared ranges (no square root); a row sum is finite exactly when all of its entries are
-    keep = (x * x + y * y + z * z >= min_range * min_range) & torch.isfinite(pts.sum(1))
-    return pts[keep]
+    # squared ranges (no square root); a sum is finite exactly when all of its terms are, so one
+    # check covers every column (a squared range that overflows is dropped too)
+    r2 = x * x + y * y + z * z
+    total = r2
+    for c in range(3, pts.shape[1]):  # a column at a time: a row sum over [N, C] is far slower
+        total = total + pts[:, c]
+    keep = (r2 >= min_range * min_range) & torch.isfinite(total)
+    return pts.index_select(0, keep.nonzero().squeeze(1))  # faster than boolean-mask indexing
 
 
 def prepare_points(
