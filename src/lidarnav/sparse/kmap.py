@@ -55,6 +55,7 @@ class ExecPlan:
     pairs: int  # buffer rows that hold a pair (the rest is padding)
     n_in: int
     n_out: int
+    mirror: torch.Tensor | None = None  # [P] buffer row of each row's mirrored pair (KernelMap.mirrored)
     _mats: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -65,10 +66,18 @@ class ExecPlan:
         """The [n, P] 0/1 CSR matrix that adds every buffer row into its output row (or input row).
 
         Within a row the columns keep buffer order, so the sum order is fixed. Built on first use:
-        inference never needs the input-side one.
+        inference never needs the input-side one. For a mirrored map the input side is the output
+        side with every pair swapped for its mirror (no sort; the sum order is fixed too).
         """
         key = (to_input, dtype)
         mat = self._mats.get(key)
+        if mat is None and to_input and self.mirror is not None:
+            out_side = self.scatter(False, dtype)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                mat = torch.sparse_csr_tensor(out_side.crow_indices(), self.mirror[out_side.col_indices()],
+                                              out_side.values(), size=out_side.shape, check_invariants=False)
+            self._mats[key] = mat
         if mat is None:
             n = self.n_in if to_input else self.n_out
             # destination of every buffer row, padding rows -> n (sorted behind all real rows)
@@ -94,6 +103,8 @@ class KernelMap:
     in_idx: list[torch.Tensor]  # per offset, int64 rows of the input
     out_idx: list[torch.Tensor]  # per offset, int64 rows of the output
     identity: int | None = None  # offset whose pairs are (i, i) for all i: one direct matmul
+    # pair j of offset i is pair j of offset k^3 - 1 - i with in and out swapped (submanifold maps)
+    mirrored: bool = False
     _plan: ExecPlan | None = field(default=None, repr=False)
     _transposed: "KernelMap | None" = field(default=None, repr=False)
 
@@ -113,7 +124,7 @@ class KernelMap:
         """The map of the transposed convolution (the same pairs, in and out swapped); cached."""
         if self._transposed is None:
             self._transposed = KernelMap(
-                self.n_out, self.n_in, self.kernel_volume, self.out_idx, self.in_idx, self.identity
+                self.n_out, self.n_in, self.kernel_volume, self.out_idx, self.in_idx, self.identity, self.mirrored
             )
             self._transposed._transposed = self
         return self._transposed
@@ -142,7 +153,7 @@ class KernelMap:
         widest = max(sizes)
         pad_in = torch.zeros(widest, dtype=torch.int64, device=dev)
         pad_out = torch.full((widest,), self.n_out, dtype=torch.int64, device=dev)
-        take_in, take_out, buckets, segments = [], [], [], []
+        take_in, take_out, buckets, segments, rows = [], [], [], [], []
         start = 0
         for group, m in zip(groups, sizes):
             buckets.append((len(segments), len(group), start, m))
@@ -150,7 +161,13 @@ class KernelMap:
                 take_in += [self.in_idx[i], pad_in[: m - counts[i]]]
                 take_out += [self.out_idx[i], pad_out[: m - counts[i]]]
                 segments.append((i, start, counts[i]))
+                rows.append(m)
                 start += m
+        mirror = None
+        if self.mirrored:  # mirrored offsets share a bucket, so their segments are the same size
+            first = {i: row for i, row, _ in segments}
+            shift = torch.tensor([first[self.kernel_volume - 1 - i] - row for i, row, _ in segments], device=dev)
+            mirror = torch.arange(start, device=dev) + shift.repeat_interleave(torch.tensor(rows, device=dev))
         self._plan = ExecPlan(
             offsets=torch.tensor(order, device=dev),
             buckets=buckets,
@@ -160,6 +177,7 @@ class KernelMap:
             pairs=sum(counts[i] for i in order),
             n_in=self.n_in,
             n_out=self.n_out,
+            mirror=mirror,
         )
         return self._plan
 
@@ -250,7 +268,7 @@ def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
         back = volume - 1 - fwd  # the mirrored offset -o
         out_idx[fwd], in_idx[fwd] = sel, nbr
         out_idx[back], in_idx[back] = nbr, sel
-    return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
+    return KernelMap(n, n, volume, in_idx, out_idx, identity=centre, mirrored=True)
 
 
 def neighbour_table(half: torch.Tensor) -> torch.Tensor:
