@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ import torch
 from scipy.stats import mannwhitneyu
 
 from lidarnav.cli import main
-from lidarnav.data.dataset import PrepareConfig, SampleCache, collate, prepare
+from lidarnav.data.dataset import MANEUVERS, PrepareConfig, SampleCache, collate, prepare
 from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
 from lidarnav.data.labels import LabelConfig
 from lidarnav.data.routemap import MapConfig
@@ -24,7 +25,7 @@ from lidarnav.models.evidential import NIG
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.train.distributed import DistContext
 from lidarnav.train.config import TrainConfig, load_config, preset, preset_notes
-from lidarnav.train.trainer import BEST_FILE, HISTORY_FILE, RESUME_FILE, Trainer, auroc, policy_loss
+from lidarnav.train.trainer import BEST_FILE, HISTORY_FILE, RESUME_FILE, Trainer, auroc, open_samples, policy_loss
 
 from test_dataset import make_drive  # real KITTI scans with real OXTS as a drive
 
@@ -205,6 +206,28 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
                 [train], [val], tmp_path / "other", progress=False)
     with pytest.raises(ValueError, match="max_yaw_deg"):
         config.with_overrides(["max_yaw_deg=-1"])
+
+
+def test_turn_share_oversamples_turn_frames(caches, tmp_path):
+    train, _ = caches
+    turned = tmp_path / "turned"
+    shutil.copytree(train, turned)
+    for shard in sorted((turned / "shards").iterdir()):  # every fourth frame becomes a turn
+        codes = np.load(shard / "maneuver.npy")
+        codes[::4] = MANEUVERS.index("turn")
+        np.save(shard / "maneuver.npy", codes)
+    codes = SampleCache(turned).maneuver_codes
+    turns = np.flatnonzero(codes == MANEUVERS.index("turn"))
+    assert 0 < len(turns) < len(codes) / 2
+    config = TINY.with_overrides(["turn_share=0.5", "max_samples=6"])
+    data, _, _ = open_samples([turned], config, None, config.max_samples, config.turn_share)
+    picked = np.asarray(data.indices)
+    assert len(picked) == 6 and np.array_equal(picked, np.unique(picked))
+    others = np.setdiff1d(np.arange(len(codes)), turns)
+    for group in (turns, others):  # 3 of each, the first, the last and the one half way
+        assert np.array_equal(picked[np.isin(picked, group)], group[[0, round((len(group) - 1) / 2), -1]])
+    with pytest.raises(ValueError, match="turn_share"):
+        TINY.with_overrides(["turn_share=0.5", "max_samples=0"])
 
 
 def test_bad_inputs(caches, tmp_path):

@@ -231,11 +231,15 @@ class SampleCache(torch.utils.data.Dataset):
         self.config = PrepareConfig.from_json(json.loads(path.read_text()))
         self.shards = sorted(p for p in (self.root / SHARDS).iterdir() if p.is_dir() and not p.name.startswith("."))
         wanted = None if maneuvers is None else {MANEUVERS.index(m) for m in maneuvers}
-        index = []
+        index, kept = [], []
         for s, shard in enumerate(self.shards):
             codes = np.load(shard / "maneuver.npy")
-            index.extend((s, i) for i in range(len(codes)) if wanted is None or int(codes[i]) in wanted)
+            rows = [i for i in range(len(codes)) if wanted is None or int(codes[i]) in wanted]
+            index.extend((s, i) for i in rows)
+            kept.append(codes[rows])
         self.index = np.asarray(index, dtype=np.int64).reshape(-1, 2)
+        # [len(self)] the maneuver label (index into MANEUVERS) of every sample
+        self.maneuver_codes = np.concatenate(kept).astype(np.int64) if kept else np.zeros(0, np.int64)
         self.seed = seed
         # shared memory: set_epoch reaches DataLoader workers, persistent ones included
         self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()

@@ -42,7 +42,9 @@ class TrainConfig(PlainConfig):
     max_yaw_deg: the range of the rotation augmentation (the paper's +-10 deg), unless
     rotation_aug is off. max_shift_m > 0 adds a lateral shift augmentation (not the paper's;
     data/augment.py). init: a policy checkpoint whose weights start the run (fine-tuning; its
-    policy must be the one the run trains).
+    policy must be the one the run trains). turn_share in (0, 1) makes that share of the
+    max_samples frames turn frames (junctions, about a quarter of a drive's frames; not the
+    paper's), each group evenly spaced; 0 keeps the drives' own mix.
     """
 
     # the policy
@@ -59,6 +61,7 @@ class TrainConfig(PlainConfig):
     max_yaw_deg: float = 10.0
     max_shift_m: float = 0.0
     max_samples: int = 0
+    turn_share: float = 0.0
     # the optimisation
     init: str = ""
     epochs: int = 250
@@ -108,6 +111,8 @@ class TrainConfig(PlainConfig):
             problems.append("max_yaw_deg must be in [0, 90] and max_shift_m in [0, 5]")
         if min(self.max_samples, self.val_max_samples, self.workers, self.threads) < 0:
             problems.append("sample limits, workers and threads must be >= 0")
+        if not 0 <= self.turn_share < 1 or (self.turn_share and not self.max_samples):
+            problems.append("turn_share must be in [0, 1) and needs max_samples > 0")
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
 

@@ -34,7 +34,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 from tqdm import tqdm
 
 from lidarnav.data.augment import AugmentConfig
-from lidarnav.data.dataset import PrepareConfig, SampleCache, collate
+from lidarnav.data.dataset import MANEUVERS, PrepareConfig, SampleCache, collate
 from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
 from lidarnav.data.points import prepare_points
 from lidarnav.files import write_json
@@ -57,8 +57,9 @@ _MACHINERY = {"workers", "threads", "log_every"}
 
 
 def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augment: AugmentConfig | None,
-                 limit: int = 0) -> tuple[Dataset, list[SampleCache], PrepareConfig]:
-    """The samples of caches `paths` (training's maneuvers only), `limit` > 0 of them evenly spaced.
+                 limit: int = 0, turn_share: float = 0.0) -> tuple[Dataset, list[SampleCache], PrepareConfig]:
+    """The samples of caches `paths` (training's maneuvers only), `limit` > 0 of them evenly
+    spaced; with `turn_share`, that share of them turn frames (each group evenly spaced).
 
     All caches must have been prepared alike, at the config's voxel size.
     """
@@ -77,9 +78,20 @@ def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augmen
     data: Dataset = caches[0] if len(caches) == 1 else ConcatDataset(caches)
     if len(data) == 0:
         raise ValueError(f"no samples of maneuvers {config.train_maneuvers} in {[str(p) for p in paths]}")
-    if 0 < limit < len(data):
-        data = Subset(data, np.unique(np.linspace(0, len(data) - 1, limit).round().astype(np.int64)).tolist())
+    if turn_share:
+        turns = np.concatenate([c.maneuver_codes for c in caches]) == MANEUVERS.index("turn")
+        groups = [np.flatnonzero(turns), np.flatnonzero(~turns)]
+        wanted = [min(round(turn_share * limit), len(groups[0])), 0]
+        wanted[1] = min(limit - wanted[0], len(groups[1]))
+        data = Subset(data, np.sort(np.concatenate([g[_evenly(len(g), k)] for g, k in zip(groups, wanted)])).tolist())
+    elif 0 < limit < len(data):
+        data = Subset(data, _evenly(len(data), limit).tolist())
     return data, caches, prepare
+
+
+def _evenly(n: int, k: int) -> np.ndarray:
+    """k of the positions 0 .. n - 1, evenly spaced (all when k >= n)."""
+    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(np.int64)) if k > 0 and n else np.zeros(0, np.int64)
 
 
 class CorruptedScans(Dataset):
@@ -167,7 +179,8 @@ class Trainer:
         if config.augment:
             augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0,
                                     max_shift=config.max_shift_m)
-        self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples)
+        self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples,
+                                                                       config.turn_share)
         self.val_set, self.val_caches, val_prepare = open_samples(val, config, None, config.val_max_samples)
         if val_prepare != self.prepare:
             raise ValueError("the validation caches were prepared with other settings than the training caches")
