@@ -81,6 +81,24 @@ def test_latest_frame_in_a_bin_stands_for_it_and_old_bins_expire():
     assert out.n == 1 and out.control == 7.0
 
 
+def test_frame_without_evidence_gets_no_weight_and_keeps_its_bins_prediction():
+    f = EvidentialFusion(2)
+    f.update(0.0, np.array([0.0, 0.4]), _nig_with_var([1.0, 1.0]))
+    # a repeated scan in a new bin: evidential fusion falls back on the earlier prediction
+    out = f.update(1.0, np.array([3.0, 3.0]), _nig_with_var([1e-4, 1e-4]), evidence=False)
+    assert out.control == pytest.approx(0.4) and out.n == 2
+    # in the same bin as a real frame it does not replace that frame's prediction
+    out = f.update(1.4, np.array([5.0, 5.0]), _nig_with_var([1e-4, 1e-4]), evidence=False)
+    assert out.control == pytest.approx(0.4)
+    # with no other member, the unweighted mean of what there is
+    g = EvidentialFusion(2)
+    lone = g.update(0.0, np.array([0.7, 0.1]), _nig_with_var([1.0, 1.0]), evidence=False)
+    assert lone.control == 0.7 and lone.variance == math.inf
+    uni = EvidentialFusion(2, mode="uniform")
+    uni.update(0.0, np.array([0.0, 0.4]), _nig_with_var([1.0, 1.0]))
+    assert uni.update(1.0, np.array([3.0, 3.0]), _nig_with_var([1.0, 1.0]), evidence=False).control == pytest.approx(1.7)
+
+
 def test_predictive_variance_option_changes_weights():
     # same epistemic variance, different nu: predictive var = epi * (1 + nu) differs
     nig_a = (np.zeros(2), np.array([1.0, 1.0]), np.array([2.0, 2.0]), np.array([1.0, 1.0]))

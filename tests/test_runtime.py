@@ -86,6 +86,32 @@ def test_blackout_and_reset():
     assert math.isfinite(u) and rt.last.n == 1 and rt.last.d == 0.0
 
 
+def test_repeated_scan_gets_no_weight_when_asked():
+    rng = np.random.default_rng(4)
+    scans = [_scan(rng) for _ in range(3)]
+    frames = scans + [scans[-1].copy(), scans[-1]]  # a stalled driver re-sends its last scan twice
+    runs = {}
+    for skip in (False, True):
+        rt = Runtime(StandIn(), prepare=PREP, skip_repeated=skip)
+        runs[skip] = [(rt.step(s, Odometry(0.1 * i, 10.0, 0.0)), rt.last) for i, s in enumerate(frames)]
+    assert [info.repeated for _, info in runs[True]] == [False, False, False, True, True]
+    assert not any(info.repeated for _, info in runs[False])
+    for (u_plain, a), (u_skip, b) in zip(runs[False][:3], runs[True][:3]):
+        assert u_plain == u_skip
+    # the repeats' predictions are the same as the original's, but only the plain runtime
+    # counts them as evidence: with skipping, frame 3 fuses frames 0..2's predictions for it
+    history = [info for _, info in runs[True]]
+    xs = [history[3 - k].prediction[k] for k in range(1, K)]
+    lam = [1 / history[3 - k].variance[k] for k in range(1, K)]
+    assert runs[True][3][0] == pytest.approx(np.dot(lam, xs) / np.sum(lam), rel=1e-9)
+    assert runs[True][3][0] != pytest.approx(runs[False][3][0], rel=1e-6)
+    # an empty scan is a blackout, whose variance speaks for itself: never a repeat
+    rt = Runtime(StandIn(), prepare=PREP, skip_repeated=True)
+    for i in range(2):
+        rt.step(np.zeros((0, 4), np.float32), Odometry(0.1 * i, 10.0, 0.0))
+        assert not rt.last.repeated
+
+
 def test_scan_prepared_as_for_training():
     rng = np.random.default_rng(3)
     scan = _scan(rng, 5000)

@@ -75,11 +75,15 @@ class EvidentialFusion:
         """The distance bin of travelled distance d (metres)."""
         return math.floor(d / self.spacing + 0.5)
 
-    def update(self, d: float, x: np.ndarray, nig: tuple[np.ndarray, ...] | None = None) -> Fused:
+    def update(self, d: float, x: np.ndarray, nig: tuple[np.ndarray, ...] | None = None,
+               evidence: bool = True) -> Fused:
         """Store this frame's predictions at distance d and return the fused control for d.
 
         x: the K controls; nig: (gamma, nu, alpha, beta), each of K values, or None for a
-        deterministic policy (then only "none" and "uniform" apply).
+        deterministic policy (then only "none" and "uniform" apply). evidence=False marks a
+        frame that brings no new information (a repeated scan): its predictions are stored with
+        infinite variance, so evidential fusion gives them no weight while any other member has
+        some, and they never replace a prediction already in their bin (not the paper's).
         """
         x = np.asarray(x, dtype=np.float64)
         if x.shape != (self.lookaheads,):
@@ -98,11 +102,14 @@ class EvidentialFusion:
                 var = _VARIANCES[self.variance](nu, alpha, beta)
             if np.isnan(var).any() or (var < 0).any():
                 raise ValueError("NIG parameters give no valid variance (need nu, beta > 0, alpha > 1)")
+            if not evidence:
+                var = np.full(self.lookaheads, np.inf)
         b = self.bin_of(d)
         if self._last_bin is not None and b < self._last_bin:
             raise ValueError(f"travelled distance went back (bin {b} after {self._last_bin})")
         self._last_bin = b
-        self._store[b] = (x, var)  # the latest frame in a bin stands for it
+        if evidence or b not in self._store:
+            self._store[b] = (x, var)  # the latest frame in a bin stands for it
         for old in [k for k in self._store if k <= b - self.lookaheads]:
             del self._store[old]
         return self._fuse(b)

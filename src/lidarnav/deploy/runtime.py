@@ -58,7 +58,8 @@ class StepInfo:
     """What one step saw and did, for reports.
 
     prediction [K] and variance [K] (NaN for a deterministic head) are the policy's raw outputs;
-    control / fused_variance / n come from the fusion; latency_s is the whole step's wall time.
+    control / fused_variance / n come from the fusion; latency_s is the whole step's wall time;
+    repeated: the scan was the previous one again (see Runtime's skip_repeated).
     """
 
     t: float
@@ -71,6 +72,7 @@ class StepInfo:
     n: int
     progress: float | None
     latency_s: float
+    repeated: bool = False
 
 
 @dataclass
@@ -114,12 +116,15 @@ class Runtime:
     default: the checkpoint's, else PrepareConfig()); variance: which NIG variance weights the
     fusion; show_route=False blanks the route channel of the map (roads only: a navigation
     model asked to drive with no route, as in training's route dropout). K and the spacing come
-    from the policy's config when it has one.
+    from the policy's config when it has one. skip_repeated=True (not the paper's) gives a scan
+    identical to the previous one no weight in evidential fusion: a real scan never repeats to
+    the bit, so it is a stalled driver re-sending its last message, whose prediction the variance
+    cannot flag (the network is as sure of it as of the original).
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
-                 odometry: OdometryEKF | None = None, show_route: bool = True) -> None:
+                 odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False) -> None:
         if isinstance(policy, (str, os.PathLike)):
             policy, stored = load_policy(policy)
             prepare = prepare or stored
@@ -127,6 +132,8 @@ class Runtime:
         self.policy = policy.eval()
         self.uses_map = bool(getattr(policy, "uses_map", False))
         self.show_route = show_route
+        self.skip_repeated = skip_repeated
+        self._last_scan: np.ndarray | None = None
         config = getattr(policy, "config", None)
         k = getattr(config, "k", prepare.labels.k)
         spacing = getattr(config, "spacing", prepare.labels.spacing)
@@ -145,6 +152,7 @@ class Runtime:
         self.odometry.reset()
         self._track = None
         self.last = None
+        self._last_scan = None
 
     def _map(self, gps: GpsFix | None, route: RouteMapper | None) -> tuple[torch.Tensor, float | None]:
         """The route map [1, 2, S, S] in [0, 1] (black without a fix) and the route progress."""
@@ -174,6 +182,10 @@ class Runtime:
         scan = np.asarray(scan, dtype=np.float32)
         if scan.ndim != 2 or scan.shape[1] < 4:
             raise ValueError(f"a scan is [N, 4] (x y z reflectance), got shape {scan.shape}")
+        repeated = (self.skip_repeated and len(scan) > 0 and self._last_scan is not None
+                    and np.array_equal(scan, self._last_scan))
+        if self.skip_repeated:
+            self._last_scan = scan.copy()  # the caller may refill its buffer
         cfg = self.prepare
         coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
         lidar = sparse_collate([coords], [feats])
@@ -184,8 +196,8 @@ class Runtime:
         if not np.isfinite(x).all():
             raise RuntimeError(f"the policy returned a non-finite control {x}")
         est = self.odometry.step(odometry.t, odometry.speed, odometry.yaw_rate)
-        fused = self.fusion.update(est.d, x, nig_np)
+        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated)
         variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
-                             fused.variance, fused.n, progress, time.perf_counter() - start)
+                             fused.variance, fused.n, progress, time.perf_counter() - start, repeated)
         return fused.control

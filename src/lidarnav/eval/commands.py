@@ -88,6 +88,7 @@ class Job:
     checkpoint: str | None
     fusion: str = "n/a"
     show_route: bool = True
+    skip_repeated: bool = False  # Runtime's skip_repeated
 
     def key(self, lidar: LidarConfig) -> str:
         """What identifies a finished job in a journal: the scenario with all its settings, the
@@ -98,14 +99,15 @@ class Job:
             return f"{self.scenario.name}@{settings} | expert"
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
-                f" | route={self.show_route}")
+                f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else ""))
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
-               expert: bool, without_route: bool = False) -> list[Job]:
+               expert: bool, without_route: bool = False, skip_repeated: bool = False) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
-    without_route: also drive each map-taking checkpoint with the route left off its map.
+    without_route: also drive each map-taking checkpoint with the route left off its map;
+    skip_repeated: the policies' runtimes give repeated scans no weight (Runtime).
     """
     controllers = []
     for ckpt in checkpoints:
@@ -114,9 +116,9 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [(str(ckpt), fusion, show) for show in routes]
+            controllers += [(str(ckpt), fusion, show, skip_repeated) for show in routes]
     if expert:
-        controllers.append((None, "n/a", True))
+        controllers.append((None, "n/a", True, False))
     if not controllers:
         raise ValueError("nothing to drive: give --checkpoint and/or --expert")
     return [Job(sc, *c) for sc in scenarios for c in controllers]
@@ -136,8 +138,10 @@ class _Driver:
         if job.checkpoint not in self.policies:
             self.policies[job.checkpoint] = load_policy(job.checkpoint)
         policy, prepare = self.policies[job.checkpoint]
-        label = f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
-        return PolicyController(Runtime(policy, job.fusion, prepare, show_route=job.show_route), label)
+        label = (f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
+                 f"{' (repeats skipped)' if job.skip_repeated else ''}")
+        runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated)
+        return PolicyController(runtime, label)
 
     def run(self, job: Job) -> list[dict]:
         sc = job.scenario
@@ -241,7 +245,7 @@ def _drive(args: argparse.Namespace) -> int:
         if s.name not in seen:
             seen.add(s.name)
             unique.append(s)
-    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route)
+    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route, args.skip_repeated_scans)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -288,6 +292,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--expert", action="store_true", help="add the expert reference row (true pose, not learned)")
     p.add_argument("--without-route", action="store_true",
                    help="also drive each navigation (map) checkpoint with no route on its map")
+    p.add_argument("--skip-repeated-scans", action="store_true",
+                   help="give a scan identical to the previous one (a stalled driver) no weight in evidential "
+                        "fusion (not the paper's)")
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
