@@ -112,8 +112,9 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     if not bool(torch.isfinite(points.sum(0)).all()) and not bool(torch.isfinite(points).all()):
         raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
     grid = torch.floor(points[:, :3] / voxel_size)
-    lo, hi = torch.aminmax(grid, dim=0)
-    lo, hi = lo.tolist(), hi.tolist()
+    # column by column: a reduction over dim 0 of the narrow [N, 3] is twice as slow
+    lo, hi = zip(*(torch.aminmax(grid[:, i]) for i in range(3)))
+    lo, hi = [float(v) for v in lo], [float(v) for v in hi]
     if max(abs(v) for v in lo + hi) >= 2**30:
         raise ValueError("points too far from the origin for int32 voxel coordinates")
     packer = CoordPacker([0] + [int(v) for v in lo], [0] + [int(v) for v in hi], points.device, margin=0)
