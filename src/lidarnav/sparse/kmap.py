@@ -35,6 +35,12 @@ CHUNK = 256
 BUCKET_FILL = 0.8
 
 
+def _small_int(largest: int) -> torch.dtype:
+    """The narrowest integer type for sort keys up to `largest`: torch's CPU sort of int16 or
+    uint8 keys takes half the time of int32 (or less)."""
+    return torch.uint8 if largest < 2**8 else torch.int16 if largest < 2**15 else torch.int32
+
+
 @dataclass
 class ExecPlan:
     """How a conv with this map runs: offsets (all but the identity) bucketed by pair count, each
@@ -82,7 +88,7 @@ class ExecPlan:
             n = self.n_in if to_input else self.n_out
             # destination of every buffer row, padding rows -> n (sorted behind all real rows)
             dst = torch.where(self.take_out < self.n_out, self.take_in, n) if to_input else self.take_out
-            cols = torch.sort(dst.to(torch.int32), stable=True).indices[: self.pairs]
+            cols = torch.sort(dst.to(_small_int(n)), stable=True).indices[: self.pairs]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=dst.device)
             torch.cumsum(torch.bincount(dst, minlength=n + 1)[:n], 0, out=crow[1:])
             ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
@@ -358,7 +364,7 @@ def strided_map(
     if kernel_size == stride:
         rem = torch.remainder(coords[:, 1:], stride)  # floor semantics, also below zero
         offset_id = ((rem[:, 0] * kernel_size + rem[:, 1]) * kernel_size + rem[:, 2]).to(torch.int32)
-        order = torch.argsort(offset_id, stable=True)  # input rows, grouped by offset
+        order = torch.argsort(offset_id.to(_small_int(volume - 1)), stable=True)  # input rows, grouped by offset
         counts = torch.bincount(offset_id, minlength=volume).tolist()
         in_idx = list(torch.split(order, counts))
         out_idx = list(torch.split(inverse[order], counts))
