@@ -1,8 +1,9 @@
 """lidarnav.sparse: a sparse 3D convolution engine in PyTorch (depends on torch alone).
 
-Sites are exact integer coordinates; kernel maps are built on the tensor's device by sorted search
-over exact packed keys and cached per stride, so every conv of a level shares one; convs run as
-gather-GEMM-scatter with a custom backward that reuses the maps. See conv.py for the semantics.
+Sites are exact integer coordinates; kernel maps are built on the tensor's device (3x3x3 maps read
+off the next coarser grid's, others by sorted search over exact packed keys) and cached per
+stride, so every conv of a level shares one; convs run as gather-GEMM-scatter with a custom
+backward that reuses the maps. See conv.py for the semantics.
 """
 
 from .conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, count_macs, set_deterministic, sparse_conv
