@@ -1,0 +1,122 @@
+"""The sparse engine against its own version at another commit, side by side in one process.
+
+On a shared machine the same pass can take 1.5x longer from one minute to the next, so two
+versions timed in separate runs cannot be compared. This loads `lidarnav.sparse` as it was at
+--ref (from git) as a second package, builds the same Fast-LiDARNet-shaped stack (stem, four
+blocks of two SubMConv3d, a stride-2 conv after each; BatchNorm and ReLU; same weights) on each
+engine, checks that both give the same output, and times them in alternating passes on the real
+KITTI scan (voxelization and kernel maps included). The headline figure is the median over the
+pairs of consecutive passes of their time ratio, which a load change disturbs least.
+
+    python benchmarks/engine_ab.py --ref HEAD~3 --threads 1 --voxel-size 0.4 --json bench-results/engine_ab.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lidarnav import sparse
+from lidarnav.data.drive import read_scan
+from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, filter_points
+from lidarnav.files import write_json
+
+ROOT = Path(__file__).resolve().parents[1]
+DENSE_SCAN = ROOT / ".." / "shared" / "data" / "kitti_dense_scan" / "000000.bin"
+PACKAGE = "src/lidarnav/sparse"
+
+
+def engine_at(rev: str, folder: Path):
+    """lidarnav.sparse as it was at git revision `rev`, imported as a package of its own."""
+    git = ["git", "-C", str(ROOT)]
+    files = subprocess.run(git + ["ls-tree", "--name-only", f"{rev}:{PACKAGE}"], check=True,
+                           capture_output=True, text=True).stdout.split()
+    if "__init__.py" not in files:
+        raise SystemExit(f"{rev} has no {PACKAGE} package")
+    package = folder / "ref_sparse"
+    package.mkdir()
+    for name in files:
+        if name.endswith(".py"):
+            text = subprocess.run(git + ["show", f"{rev}:{PACKAGE}/{name}"], check=True,
+                                  capture_output=True, text=True).stdout
+            (package / name).write_text(text)
+    sys.path.insert(0, str(folder))
+    return importlib.import_module("ref_sparse")
+
+
+def stack(sp, train: bool) -> torch.nn.Sequential:
+    """The Fast-LiDARNet-shaped stack on engine `sp`, weights from seed 0."""
+    torch.manual_seed(0)
+    layers = [sp.SubMConv3d(4, 16), sp.BatchNorm(16), sp.ReLU()]
+    widths = (16, 16, 32, 64)
+    for i, c in enumerate(widths):
+        out = widths[min(i + 1, 3)]
+        layers += [sp.SubMConv3d(c, c), sp.BatchNorm(c), sp.ReLU(), sp.SubMConv3d(c, c), sp.BatchNorm(c), sp.ReLU(),
+                   sp.SparseConv3d(c, out, 2, 2), sp.BatchNorm(out), sp.ReLU()]
+    return torch.nn.Sequential(*layers).train(train)
+
+
+def one_pass(sp, net, points: torch.Tensor, voxel_size: float, train: bool) -> torch.Tensor:
+    coords, feats, _ = sp.voxelize(points, voxel_size)
+    x = sp.sparse_collate([coords], [feats])
+    if train:
+        y = net(x)
+        y.feats.sum().backward()
+        return y.feats.detach()
+    with torch.no_grad():
+        return net(x).feats
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ref", required=True, help="git revision of the engine to compare with")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--voxel-size", type=float, default=VOXEL_SIZE)
+    parser.add_argument("--train", action="store_true", help="time forward + backward instead of the forward")
+    parser.add_argument("--passes", type=int, default=40, help="passes of each engine (default %(default)s)")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args(argv)
+    if not DENSE_SCAN.exists():
+        print(f"skipped: the KITTI scan is not at {DENSE_SCAN.relative_to(DENSE_SCAN.parents[3])}")
+        return 0
+    torch.set_num_threads(args.threads)
+    points = filter_points(read_scan(DENSE_SCAN), MIN_RANGE)
+    with tempfile.TemporaryDirectory() as tmp:
+        engines = {"ref": engine_at(args.ref, Path(tmp)), "current": sparse}
+        nets = {name: stack(sp, args.train) for name, sp in engines.items()}
+        outs = {name: one_pass(sp, nets[name], points, args.voxel_size, args.train) for name, sp in engines.items()}
+        same = bool(torch.equal(outs["ref"], outs["current"]))
+        times: dict[str, list[float]] = {"ref": [], "current": []}
+        for i in range(args.passes):
+            for name in ("ref", "current") if i % 2 else ("current", "ref"):  # neither always goes first
+                start = time.perf_counter()
+                one_pass(engines[name], nets[name], points, args.voxel_size, args.train)
+                times[name].append((time.perf_counter() - start) * 1e3)
+    ratios = np.array(times["current"]) / np.array(times["ref"])
+    report = {
+        "benchmark": "engine_ab", "ref_revision": args.ref, "threads": args.threads, "voxel_size_m": args.voxel_size,
+        "pass": "forward+backward" if args.train else "forward", "passes": args.passes, "same_output": same,
+        **{name: {"median_ms": statistics.median(t), "p10_ms": float(np.percentile(t, 10)), "min_ms": min(t)}
+           for name, t in times.items()},
+        "paired_ratio_median": float(np.median(ratios)),
+    }
+    print(f"{report['pass']}, {args.threads} thread(s), {args.voxel_size} m voxels, {args.passes} passes each: "
+          f"{args.ref} {report['ref']['median_ms']:.1f} ms, current {report['current']['median_ms']:.1f} ms "
+          f"(medians); current / {args.ref} = {report['paired_ratio_median']:.3f} (median of paired ratios); "
+          f"same output: {same}")
+    if args.json:
+        write_json(args.json, report)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
