@@ -62,7 +62,8 @@ class ExecPlan:
     pairs: int  # buffer rows that hold a pair (the rest is padding)
     n_in: int
     n_out: int
-    mirror: torch.Tensor | None = None  # [P] buffer row of each row's mirrored pair (KernelMap.mirrored)
+    kernel_volume: int
+    mirrored: bool = False  # KernelMap.mirrored
     _mats: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -78,11 +79,11 @@ class ExecPlan:
         """
         key = (to_input, dtype)
         mat = self._mats.get(key)
-        if mat is None and to_input and self.mirror is not None:
+        if mat is None and to_input and self.mirrored:
             out_side = self.scatter(False, dtype)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", UserWarning)
-                mat = torch.sparse_csr_tensor(out_side.crow_indices(), self.mirror[out_side.col_indices()],
+                mat = torch.sparse_csr_tensor(out_side.crow_indices(), self._mirror()[out_side.col_indices()],
                                               out_side.values(), size=out_side.shape, check_invariants=False)
             self._mats[key] = mat
         if mat is None:
@@ -98,6 +99,15 @@ class ExecPlan:
                 mat = torch.sparse_csr_tensor(crow, cols, ones, size=(n, self.rows), check_invariants=False)
             self._mats[key] = mat
         return mat
+
+    def _mirror(self) -> torch.Tensor:
+        """[P] the buffer row of each row's mirrored pair: mirrored offsets share a bucket, so
+        their segments are the same size."""
+        first = {i: start for i, start, _ in self.segments}
+        dev = self.take_in.device
+        shift = torch.tensor([first[self.kernel_volume - 1 - i] - start for i, start, _ in self.segments], device=dev)
+        sizes = torch.tensor([m for _, g, _, m in self.buckets for _ in range(g)], device=dev)
+        return torch.arange(self.rows, device=dev) + shift.repeat_interleave(sizes)
 
 
 @dataclass
@@ -160,7 +170,7 @@ class KernelMap:
         widest = max(sizes)
         pad_in = torch.zeros(widest, dtype=torch.int64, device=dev)
         pad_out = torch.full((widest,), self.n_out, dtype=torch.int64, device=dev)
-        take_in, take_out, buckets, segments, rows = [], [], [], [], []
+        take_in, take_out, buckets, segments = [], [], [], []
         start = 0
         for group, m in zip(groups, sizes):
             buckets.append((len(segments), len(group), start, m))
@@ -168,13 +178,7 @@ class KernelMap:
                 take_in += [self.in_idx[i], pad_in[: m - counts[i]]]
                 take_out += [self.out_idx[i], pad_out[: m - counts[i]]]
                 segments.append((i, start, counts[i]))
-                rows.append(m)
                 start += m
-        mirror = None
-        if self.mirrored:  # mirrored offsets share a bucket, so their segments are the same size
-            first = {i: row for i, row, _ in segments}
-            shift = torch.tensor([first[self.kernel_volume - 1 - i] - row for i, row, _ in segments], device=dev)
-            mirror = torch.arange(start, device=dev) + shift.repeat_interleave(torch.tensor(rows, device=dev))
         self._plan = ExecPlan(
             offsets=torch.tensor(order, device=dev),
             buckets=buckets,
@@ -184,7 +188,8 @@ class KernelMap:
             pairs=sum(counts[i] for i in order),
             n_in=self.n_in,
             n_out=self.n_out,
-            mirror=mirror,
+            kernel_volume=self.kernel_volume,
+            mirrored=self.mirrored,
         )
         return self._plan
 
