@@ -13,7 +13,9 @@ from lidarnav import sparse
 from lidarnav.data.dataset import collate
 from lidarnav.models.policy import Policy, PolicyConfig
 from lidarnav.train.config import TrainConfig
-from lidarnav.train.distributed import DistContext, SyncDenseBatchNorm, SyncSparseBatchNorm, sync_batchnorm, unwrap, wrap
+from lidarnav.train.distributed import (
+    DistContext, SyncDenseBatchNorm, SyncSparseBatchNorm, shutdown, sync_batchnorm, unwrap, wrap,
+)
 from lidarnav.train.trainer import policy_loss, run_policy
 
 CONFIG = PolicyConfig(backbone="fastlidarnet", map=True, head="hybrid", k=4, hidden=(32,))
@@ -56,19 +58,21 @@ def _worker(rank: int, world: int, init: str, state: dict, samples: list[dict], 
     try:
         share = len(samples) // world
         mine = samples[rank * share:(rank + 1) * share]
-        result = {}
-        for name in ("synced", "plain"):
-            policy = Policy(CONFIG).double()
-            policy.load_state_dict(state)
-            if name == "synced":
-                model = wrap(policy, DistContext(rank, world, rank, CPU))
-            else:
-                model = nn.parallel.DistributedDataParallel(policy)
-            result[name] = _grads(model, mine)
+        result = {name: _shard_grads(name, rank, world, state, mine) for name in ("synced", "plain")}
         if rank == 0:
             torch.save(result, out)
     finally:
-        dist.destroy_process_group()
+        shutdown()  # the models are gone by now, as shutdown needs
+
+
+def _shard_grads(name: str, rank: int, world: int, state: dict, mine: list[dict]) -> tuple[dict, dict]:
+    policy = Policy(CONFIG).double()
+    policy.load_state_dict(state)
+    if name == "synced":
+        model = wrap(policy, DistContext(rank, world, rank, CPU))
+    else:
+        model = nn.parallel.DistributedDataParallel(policy)
+    return _grads(model, mine)
 
 
 def test_two_gloo_processes_give_the_single_process_gradients(tmp_path):

@@ -15,6 +15,7 @@ torch's own SyncBatchNorm takes dense GPU tensors only; ours works on any device
 
 from __future__ import annotations
 
+import gc
 import itertools
 import os
 from dataclasses import dataclass
@@ -61,7 +62,12 @@ def init_from_env(device: str | None = None) -> DistContext:
 
 
 def shutdown() -> None:
-    """Leave the process group, if any."""
+    """Leave the process group, if any. Call it once the DistributedDataParallel models are gone:
+    a DDP reducer that outlives the group ends it from its own destructor, which holds the GIL
+    while it waits for gloo's worker threads, and a worker still releasing a finished job needs
+    the GIL, so the process hangs at exit (now and then). Dropped here, the group is ended by its
+    Python object, which releases the GIL first."""
+    gc.collect()  # DDP modules can sit in reference cycles
     if dist.is_initialized():
         dist.destroy_process_group()
 

@@ -370,24 +370,28 @@ def _train_command(args: argparse.Namespace) -> int:
         raise SystemExit("lidarnav train: --data, --val and --out are required")
     ctx = distributed.init_from_env(args.device)
     try:
-        out = Path(args.out)
-        if ctx.is_main:
-            out.mkdir(parents=True, exist_ok=True)
-            notes = preset_notes(args.config) if args.config in PRESETS else {}
-            write_json(out / CONFIG_FILE, {"config": config.to_dict(), "base": str(args.config),
-                                            "overrides": list(args.overrides), "differs_from_paper": notes,
-                                            "data": [str(p) for p in args.data], "val": [str(p) for p in args.val]})
-        trainer = Trainer(config, args.data, args.val, out, ctx)
-        if ctx.is_main:
-            start = f"resuming after epoch {trainer.epoch}" if trainer.epoch else "starting"
-            print(f"{len(trainer.train_set)} training and {len(trainer.val_set)} validation frames, "
-                  f"{sum(p.numel() for p in trainer.policy.parameters())} parameters; {start}")
-        history = trainer.fit()
-        if ctx.is_main and history:
-            print(f"best validation MAE {trainer.best_mae:.6f} 1/m; policy in {out / BEST_FILE}")
+        _train(config, args, ctx)
     finally:
-        distributed.shutdown()
+        distributed.shutdown()  # after the trainer (and its DDP model) is gone, as shutdown needs
     return 0
+
+
+def _train(config: TrainConfig, args: argparse.Namespace, ctx: distributed.DistContext) -> None:
+    out = Path(args.out)
+    if ctx.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        notes = preset_notes(args.config) if args.config in PRESETS else {}
+        write_json(out / CONFIG_FILE, {"config": config.to_dict(), "base": str(args.config),
+                                        "overrides": list(args.overrides), "differs_from_paper": notes,
+                                        "data": [str(p) for p in args.data], "val": [str(p) for p in args.val]})
+    trainer = Trainer(config, args.data, args.val, out, ctx)
+    if ctx.is_main:
+        start = f"resuming after epoch {trainer.epoch}" if trainer.epoch else "starting"
+        print(f"{len(trainer.train_set)} training and {len(trainer.val_set)} validation frames, "
+              f"{sum(p.numel() for p in trainer.policy.parameters())} parameters; {start}")
+    history = trainer.fit()
+    if ctx.is_main and history:
+        print(f"best validation MAE {trainer.best_mae:.6f} 1/m; policy in {out / BEST_FILE}")
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
