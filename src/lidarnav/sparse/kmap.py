@@ -2,8 +2,8 @@
 
 Built on the tensor's device with no Python loop over voxels: from exact packed keys (see
 coords.py) by sorted search, or, for 3x3x3 submanifold maps, read off the next coarser grid's
-neighbour table (half_from_parent). Offsets follow ``itertools.product(range(k), repeat=3)``: offset i is
-(ax, ay, az) - (k - 1) // 2 (times the dilation), az fastest.
+neighbour table (half_from_parent). Offsets follow ``itertools.product(range(k), repeat=3)``:
+offset i is (ax, ay, az) - (k - 1) // 2 (times the dilation), az fastest.
 """
 
 from __future__ import annotations
@@ -206,11 +206,6 @@ def lookup(sorted_keys: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
     return torch.where(sorted_keys[pos] == queries, pos, torch.full_like(pos, -1))
 
 
-def submanifold_map(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> KernelMap:
-    """Map of a submanifold conv over sites with sorted unique `keys`, found by search."""
-    return map_from_half(search_half(keys, packer, kernel_size, dilation), kernel_size)
-
-
 def search_half(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> torch.Tensor:
     """Half table of a submanifold conv over sites with sorted unique `keys`: [H, n] int32, row j
     the input row that each site reads at offset centre + 1 + j, or n where there is none
@@ -295,13 +290,13 @@ def neighbour_table(half: torch.Tensor) -> torch.Tensor:
     return torch.cat([back[:, :n].flip(0), sites[None], half])
 
 
-# Child codes of the 2 x 2 x 2 blocks of the stride-2 grid: bit 2 x, bit 1 y, bit 0 z (odd
-# coordinate); the code of a fine site is also its offset in a kernel-2 stride-2 conv.
-def child_codes(coords: torch.Tensor) -> torch.Tensor:
-    """Code (x & 1) * 4 + (y & 1) * 2 + (z & 1) of sites [N, 4], int32 (two's complement & is the
-    floor remainder, also below zero)."""
-    odd = coords[:, 1:] & 1
-    return odd[:, 0] * 4 + odd[:, 1] * 2 + odd[:, 2]
+def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
+    """Where each site [N, 4] lies in its stride^3 block of the coarser grid, int32:
+    ((x mod s) s + y mod s) s + z mod s (floor remainders, also below zero). That is the site's
+    offset in a strided conv with kernel = stride and, for stride 2, its slot in child_table (its
+    child code: bit 2 x, bit 1 y, bit 0 z odd)."""
+    rem = torch.remainder(coords[:, 1:], stride)
+    return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
 
 
 def child_table(codes: torch.Tensor, parent: torch.Tensor, n_parent: int) -> torch.Tensor:
@@ -360,7 +355,7 @@ def strided_map(
     """Map of a strided conv: output p (a coarse site) reads input s * p + o_i.
 
     For kernel size == stride (offsets 0..s-1) every input has exactly one output, its coarse
-    site `inverse`, so the map is read off the remainders with no search. Otherwise each offset
+    site `inverse`, at its offset block_codes, so the map needs no search. Otherwise each offset
     searches the coarse sites whose fine image s * p + o is an input.
     """
     n = coords.shape[0]
@@ -368,8 +363,7 @@ def strided_map(
     volume = kernel_size**3
     offsets = kernel_offsets(kernel_size)
     if kernel_size == stride:
-        rem = torch.remainder(coords[:, 1:], stride)  # floor semantics, also below zero
-        offset_id = ((rem[:, 0] * kernel_size + rem[:, 1]) * kernel_size + rem[:, 2]).to(torch.int32)
+        offset_id = block_codes(coords, stride)
         order = torch.argsort(offset_id.to(_small_int(volume - 1)), stable=True)  # input rows, grouped by offset
         counts = torch.bincount(offset_id, minlength=volume).tolist()
         in_idx = list(torch.split(order, counts))

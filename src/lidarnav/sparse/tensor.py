@@ -8,7 +8,7 @@ import torch
 
 from .coords import CoordPacker, coarse_keys
 from .kmap import (
-    KernelMap, child_codes, child_table, half_from_parent, map_from_half, neighbour_table, search_half, strided_map,
+    KernelMap, block_codes, child_table, half_from_parent, map_from_half, neighbour_table, search_half, strided_map,
 )
 
 # Submanifold 3x3x3 maps of grids with fewer sites are searched instead of read off the coarser grid.
@@ -111,7 +111,7 @@ class MapCache:
         entry = self._store.get(key)
         if entry is None:
             parent = self._coarse(stride, 2).to(torch.int32)
-            codes = child_codes(self.coords(stride))
+            codes = block_codes(self.coords(stride), 2)
             entry = (codes, parent, child_table(codes, parent, len(self.coords(2 * stride))))
             self._store[key] = entry
         return entry
