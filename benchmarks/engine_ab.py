@@ -28,10 +28,10 @@ import torch
 from lidarnav import sparse
 from lidarnav.data.drive import read_scan
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, filter_points
+from lidarnav.eval.efficiency import HEADLINE_SCAN
 from lidarnav.files import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
-DENSE_SCAN = ROOT / ".." / "shared" / "data" / "kitti_dense_scan" / "000000.bin"
 PACKAGE = "src/lidarnav/sparse"
 
 
@@ -85,11 +85,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--passes", type=int, default=40, help="passes of each engine (default %(default)s)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
-    if not DENSE_SCAN.exists():
-        print(f"skipped: the KITTI scan is not at {DENSE_SCAN.relative_to(DENSE_SCAN.parents[3])}")
+    if not HEADLINE_SCAN.exists():
+        print(f"skipped: the KITTI scan is not at {HEADLINE_SCAN.relative_to(HEADLINE_SCAN.parents[3])}")
         return 0
     torch.set_num_threads(args.threads)
-    points = filter_points(read_scan(DENSE_SCAN), MIN_RANGE)
+    points = filter_points(read_scan(HEADLINE_SCAN), MIN_RANGE)
     with tempfile.TemporaryDirectory() as tmp:
         engines = {"ref": engine_at(args.ref, Path(tmp)), "current": sparse}
         nets = {name: stack(sp, args.train) for name, sp in engines.items()}
