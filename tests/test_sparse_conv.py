@@ -1,4 +1,7 @@
-"""The sparse engine against dense torch.nn.functional.conv3d / conv_transpose3d references."""
+"""The sparse engine against dense torch.nn.functional.conv3d / conv_transpose3d references.
+
+Every test runs twice: with the native CPU index work and forward (lidarnav.sparse.native) and
+with torch ops alone, the path CUDA takes."""
 
 from __future__ import annotations
 
@@ -10,8 +13,19 @@ import torch
 import torch.nn.functional as F
 
 from lidarnav.sparse import (
-    SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, count_macs, kernel_offsets, sparse_conv,
+    SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, count_macs, kernel_offsets, native, sparse_conv,
 )
+
+
+@pytest.fixture(autouse=True, params=["native", "torch-ops"])
+def engine(request):
+    if request.param == "torch-ops":
+        with native.torch_ops_only():
+            yield request.param
+    else:
+        if not native.available(torch.zeros(0)):
+            pytest.skip("native index primitives unavailable (no C++ compiler)")
+        yield request.param
 
 
 def random_tensor(gen, batch=2, grid=8, density=0.2, channels=3, dtype=torch.float32):
@@ -170,8 +184,9 @@ def test_mac_count_is_pairs_times_channels():
 
 
 def test_bit_identical_at_one_and_two_threads():
+    """Large enough (22k sites) that every native loop splits its rows between the threads."""
     gen = torch.Generator().manual_seed(21)
-    x = random_tensor(gen, 2, 24, 0.15, 16)
+    x = random_tensor(gen, 2, 42, 0.15, 16)
     convs = [SubMConv3d(16, 32), SparseConv3d(32, 32, 2), SparseConv3d(32, 16, 3), SubMConv3d(16, 16)]
     results = []
     before = torch.get_num_threads()
@@ -225,19 +240,22 @@ def test_offsets_follow_itertools_order():
 
 @pytest.mark.parametrize("seed", range(4))
 def test_coarse_grid_lookup_equals_search(seed, monkeypatch):
-    """3x3x3 maps read off the coarser grids (down to one site) equal maps found by search, pair
-    for pair and in the same order, on unsorted, batched sites with negative coordinates."""
+    """3x3x3 maps read off the coarser grids (down to one site, torch ops) equal maps found by
+    search (native merge walks, or torch's sorted search), pair for pair and in the same order, on
+    unsorted, batched sites with negative coordinates."""
     gen = torch.Generator().manual_seed(seed)
     x = random_tensor(gen, 3, 12, (0.03, 0.2, 0.5, 0.9)[seed], 1)
     coords = x.coords.clone()
     coords[:, 1:] -= 5
     searched = SparseTensor(x.feats, coords).maps.submanifold(1, 3, 1)
     monkeypatch.setattr("lidarnav.sparse.tensor.SEARCH_BELOW", 1)
-    maps = SparseTensor(x.feats, coords).maps
-    looked_up = maps.submanifold(1, 3, 1)
-    assert ("half", 2, 3, 1) in maps._store  # the coarser grid's table was used
-    for a, b in zip(searched.in_idx + searched.out_idx, looked_up.in_idx + looked_up.out_idx):
-        assert torch.equal(a, b)
+    with native.torch_ops_only():
+        maps = SparseTensor(x.feats, coords).maps
+        looked_up = maps.submanifold(1, 3, 1)
+        assert ("half", 2, 3, 1) in maps._store  # the coarser grid's table was used
+        for a, b in zip(searched.in_idx + searched.out_idx, looked_up.in_idx + looked_up.out_idx):
+            assert torch.equal(a, b)
+        assert torch.equal(searched.table(), looked_up.table())
 
 
 def test_offset_by_offset_scatter_equals_sparse_matmul(monkeypatch):

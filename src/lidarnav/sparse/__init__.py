@@ -6,6 +6,7 @@ stride, so every conv of a level shares one; convs run as gather-GEMM-scatter wi
 backward that reuses the maps. See conv.py for the semantics.
 """
 
+from . import native
 from .conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, count_macs, set_deterministic, sparse_conv
 from .coords import voxelize
 from .kmap import KernelMap, kernel_offsets

@@ -23,6 +23,7 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
+from . import native
 from .kmap import CHUNK, ExecPlan, KernelMap
 from .tensor import SparseTensor
 
@@ -125,6 +126,8 @@ def _identity_or_zeros(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, n
 
 
 def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
+    if native.convolves(x, weight):
+        return native.list_conv(x, kmap.row_lists(), weight)
     out = _identity_or_zeros(x, weight, kmap, kmap.n_out, transpose=False)
     plan = kmap.plan()
     if plan is not None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import torch
 
+from . import native
+
 # Spatial margin of the packed box: offsets up to +-MARGIN voxels (kernel radius x dilation)
 # stay exact. Kernel size 3 with dilation up to 8, or kernel size up to 17, fit.
 MARGIN = 8
@@ -87,7 +89,7 @@ def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
     coarse_packer = packer.coarsened(factor)
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
-    keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
+    keys, inverse = native.unique_inverse(coarse_packer.pack(coarse))
     return coarse_packer, keys, coarse_packer.unpack(keys), inverse
 
 
@@ -118,7 +120,7 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     if max(abs(v) for v in lo + hi) >= 2**30:
         raise ValueError("points too far from the origin for int32 voxel coordinates")
     packer = CoordPacker([0] + [int(v) for v in lo], [0] + [int(v) for v in hi], points.device, margin=0)
-    keys, inverse = torch.unique(packer.pack(grid), sorted=True, return_inverse=True)
+    keys, inverse = native.unique_inverse(packer.pack(grid))
     coords = packer.unpack(keys)[:, 1:].contiguous()
     m = coords.shape[0]
     counts = torch.bincount(inverse, minlength=m).to(points.dtype)

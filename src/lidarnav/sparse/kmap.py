@@ -12,9 +12,11 @@ import functools
 import itertools
 import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 
+from . import native
 from .coords import CoordPacker
 
 
@@ -34,12 +36,6 @@ CHUNK = 256
 # An offset joins a bucket while its pair count is at least this share of the bucket's largest,
 # which bounds the padding of the bucket's bmm.
 BUCKET_FILL = 0.8
-
-
-def _small_int(largest: int) -> torch.dtype:
-    """The narrowest integer type for sort keys up to `largest`: torch's CPU sort of int16 or
-    uint8 keys takes half the time of int32 (or less)."""
-    return torch.uint8 if largest < 2**8 else torch.int16 if largest < 2**15 else torch.int32
 
 
 @dataclass
@@ -90,9 +86,10 @@ class ExecPlan:
             n = self.n_in if to_input else self.n_out
             # destination of every buffer row, padding rows -> n (sorted behind all real rows)
             dst = torch.where(self.take_out < self.n_out, self.take_in, n) if to_input else self.take_out
-            cols = torch.sort(dst.to(_small_int(n)), stable=True).indices[: self.pairs]
+            order, counts = native.bin_order(dst, n + 1)
+            cols = order[: self.pairs]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=dst.device)
-            torch.cumsum(torch.bincount(dst, minlength=n + 1)[:n], 0, out=crow[1:])
+            torch.cumsum(counts[:n], 0, out=crow[1:])
             ones = torch.ones(cols.numel(), dtype=dtype, device=cols.device)
             with warnings.catch_warnings():  # "sparse CSR support is in beta": we use mm alone
                 warnings.simplefilter("ignore", UserWarning)
@@ -110,20 +107,66 @@ class ExecPlan:
         return torch.arange(self.rows, device=dev) + shift.repeat_interleave(sizes)
 
 
-@dataclass
 class KernelMap:
-    """Pairs per offset of one convolution, from `n_in` input sites to `n_out` output sites."""
+    """The pairs of one convolution from `n_in` input sites to `n_out` output sites, in two views
+    built on first use from what made the map: per offset, the (input row, output row) pairs
+    (`in_idx`, `out_idx`: the gather-GEMM-scatter plan and the backward), and per output row, the
+    input row it reads at each offset (`table()`, `row_lists()`: the native forward on CPU).
 
-    n_in: int
-    n_out: int
-    kernel_volume: int
-    in_idx: list[torch.Tensor]  # per offset, int64 rows of the input
-    out_idx: list[torch.Tensor]  # per offset, int64 rows of the output
-    identity: int | None = None  # offset whose pairs are (i, i) for all i: one direct matmul
-    # pair j of offset i is pair j of offset k^3 - 1 - i with in and out swapped (submanifold maps)
-    mirrored: bool = False
-    _plan: ExecPlan | None = field(default=None, repr=False)
-    _transposed: "KernelMap | None" = field(default=None, repr=False)
+    `pairs` is (in_idx, out_idx), lists of int64 rows per offset, or a function building them;
+    `table` a function building the gather table, else it is built from the pairs. `identity`:
+    the offset whose pairs are (i, i) for all i (one direct matmul); `mirrored`: pair j of offset i
+    is pair j of offset k^3 - 1 - i with in and out swapped (submanifold maps).
+    """
+
+    def __init__(self, n_in: int, n_out: int, kernel_volume: int,
+                 pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | Callable,
+                 identity: int | None = None, mirrored: bool = False, table: Callable | None = None):
+        self.n_in, self.n_out, self.kernel_volume = n_in, n_out, kernel_volume
+        self.identity, self.mirrored = identity, mirrored
+        self._pairs = pairs
+        self._table = table
+        self._lists = None
+        self._plan: ExecPlan | None = None
+        self._transposed: KernelMap | None = None
+
+    def __repr__(self) -> str:
+        return f"KernelMap(n_in={self.n_in}, n_out={self.n_out}, kernel_volume={self.kernel_volume})"
+
+    def _pair_lists(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        if callable(self._pairs):
+            self._pairs = self._pairs()
+        return self._pairs
+
+    @property
+    def in_idx(self) -> list[torch.Tensor]:
+        """Per offset, the int64 input rows of its pairs."""
+        return self._pair_lists()[0]
+
+    @property
+    def out_idx(self) -> list[torch.Tensor]:
+        """Per offset, the int64 output rows of its pairs."""
+        return self._pair_lists()[1]
+
+    def table(self) -> torch.Tensor:
+        """[n_out, k^3] int32 gather table (any strides): the input row each output reads at each
+        offset, n_in where none (a conv reads at most one input per output and offset); cached."""
+        if callable(self._table):
+            self._table = self._table()
+        if self._table is None:
+            in_idx, out_idx = self._pair_lists()
+            dev = in_idx[0].device
+            counts = torch.tensor([t.numel() for t in in_idx], device=dev)
+            slots = torch.cat(out_idx) * self.kernel_volume + torch.arange(self.kernel_volume, device=dev).repeat_interleave(counts)
+            table = torch.full((self.n_out * self.kernel_volume,), self.n_in, dtype=torch.int32, device=dev)
+            self._table = table.index_put_((slots,), torch.cat(in_idx).to(torch.int32)).view(self.n_out, self.kernel_volume)
+        return self._table
+
+    def row_lists(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The table's pairs row by row (native.row_lists), for the native forward; cached."""
+        if self._lists is None:
+            self._lists = native.row_lists(self.table(), self.n_in)
+        return self._lists
 
     @property
     def pair_counts(self) -> list[int]:
@@ -140,9 +183,8 @@ class KernelMap:
     def transposed(self) -> "KernelMap":
         """The map of the transposed convolution (the same pairs, in and out swapped); cached."""
         if self._transposed is None:
-            self._transposed = KernelMap(
-                self.n_out, self.n_in, self.kernel_volume, self.out_idx, self.in_idx, self.identity, self.mirrored
-            )
+            self._transposed = KernelMap(self.n_out, self.n_in, self.kernel_volume,
+                                         lambda: (self.out_idx, self.in_idx), self.identity, self.mirrored)
             self._transposed._transposed = self
         return self._transposed
 
@@ -254,8 +296,33 @@ def search_half(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilat
 
 
 def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
-    """The KernelMap of a submanifold half table (see search_half): its pairs and their mirrors."""
+    """The KernelMap of a submanifold half table (see search_half): its pairs and their mirrors,
+    built on first use, and its gather table, the neighbour_table."""
     volume = kernel_size**3
+    n = half.shape[1]
+    return KernelMap(n, n, volume, lambda: _half_pairs(half, volume), identity=volume // 2, mirrored=volume > 1,
+                     table=lambda: neighbour_table(half).t())
+
+
+def search_table(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> torch.Tensor:
+    """Native only: the gather table [n, k^3] of a submanifold conv over sorted unique `keys`,
+    by one merge walk per (x, y) column of the kernel (native.neighbour_table); the same table
+    as neighbour_table(search_half(...)).t()."""
+    if kernel_size % 2 != 1:
+        raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
+    return native.neighbour_table(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)])
+
+
+def map_from_table(table: torch.Tensor, kernel_size: int) -> KernelMap:
+    """The KernelMap of a submanifold gather table [n, k^3] (search_table): its pairs are those of
+    the half table it holds in its columns after the centre, built on first use."""
+    volume = kernel_size**3
+    n = table.shape[0]
+    return KernelMap(n, n, volume, lambda: _half_pairs(table[:, volume // 2 + 1:].t().contiguous(), volume),
+                     identity=volume // 2, mirrored=volume > 1, table=lambda: table)
+
+
+def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     centre = volume // 2
     n = half.shape[1]
     dev = half.device
@@ -263,19 +330,21 @@ def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
     out_idx: list[torch.Tensor] = [_empty_index(dev) for _ in range(volume)]
     in_idx[centre] = out_idx[centre] = torch.arange(n, device=dev)
     if n == 0 or centre == 0:
-        return KernelMap(n, n, volume, in_idx, out_idx, identity=centre)
-    # compact all offsets at once: (offset, site) pairs in offset-major order
-    flat = (half < n).view(-1).nonzero().squeeze(1)
-    bounds = torch.searchsorted(flat, torch.arange(centre + 1, device=dev) * n)
-    counts = bounds.diff().tolist()
-    sites = flat.remainder(n)
-    nbrs = half.view(-1).index_select(0, flat).to(torch.int64)
+        return in_idx, out_idx
+    # compact all offsets at once: (site, neighbour) pairs in offset-major order
+    if native.available(half):
+        counts, sites, nbrs = native.compact_half(half)
+    else:
+        flat = (half < n).view(-1).nonzero().squeeze(1)
+        counts = torch.searchsorted(flat, torch.arange(centre + 1, device=dev) * n).diff().tolist()
+        sites = flat.remainder(n)
+        nbrs = half.view(-1).index_select(0, flat).to(torch.int64)
     for j, (sel, nbr) in enumerate(zip(sites.split(counts), nbrs.split(counts))):
         fwd = centre + 1 + j
         back = volume - 1 - fwd  # the mirrored offset -o
         out_idx[fwd], in_idx[fwd] = sel, nbr
         out_idx[back], in_idx[back] = nbr, sel
-    return KernelMap(n, n, volume, in_idx, out_idx, identity=centre, mirrored=True)
+    return in_idx, out_idx
 
 
 def neighbour_table(half: torch.Tensor) -> torch.Tensor:
@@ -299,13 +368,14 @@ def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
     return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
 
 
-def child_table(codes: torch.Tensor, parent: torch.Tensor, n_parent: int) -> torch.Tensor:
-    """[n_parent + 1, 8] int32: the fine row in each child slot of each coarse site, n (the
-    number of fine sites) where empty; the extra last row is empty, for the coarse sentinel."""
+def child_table(codes: torch.Tensor, parent: torch.Tensor, n_parent: int, slots: int = 8) -> torch.Tensor:
+    """[n_parent + 1, slots] int32: the fine row in each child slot (block_codes) of each coarse
+    site, n (the number of fine sites) where empty; the extra last row is empty, for the coarse
+    sentinel. It is the gather table of a strided conv with kernel = stride (slots = stride^3)."""
     n = codes.numel()
-    table = torch.full(((n_parent + 1) * 8,), n, dtype=torch.int32, device=codes.device)
-    table[parent * 8 + codes] = torch.arange(n, dtype=torch.int32, device=codes.device)
-    return table.view(n_parent + 1, 8)
+    table = torch.full(((n_parent + 1) * slots,), n, dtype=torch.int32, device=codes.device)
+    table[parent * slots + codes] = torch.arange(n, dtype=torch.int32, device=codes.device)
+    return table.view(n_parent + 1, slots)
 
 
 @functools.lru_cache(maxsize=None)
@@ -364,11 +434,15 @@ def strided_map(
     offsets = kernel_offsets(kernel_size)
     if kernel_size == stride:
         offset_id = block_codes(coords, stride)
-        order = torch.argsort(offset_id.to(_small_int(volume - 1)), stable=True)  # input rows, grouped by offset
-        counts = torch.bincount(offset_id, minlength=volume).tolist()
-        in_idx = list(torch.split(order, counts))
-        out_idx = list(torch.split(inverse[order], counts))
-        return KernelMap(n, coarse_keys.numel(), volume, in_idx, out_idx)
+        n_out = coarse_keys.numel()
+
+        def pairs():
+            order, counts = native.bin_order(offset_id, volume)  # input rows, grouped by offset
+            counts = counts.tolist()
+            return list(torch.split(order, counts)), list(torch.split(inverse[order], counts))
+
+        return KernelMap(n, n_out, volume, pairs,
+                         table=lambda: child_table(offset_id, inverse, n_out, volume)[:n_out])
     in_idx, out_idx = [], []
     for o in offsets:
         shifted = coords.clone()
@@ -381,4 +455,4 @@ def strided_map(
         hit = pos >= 0
         in_idx.append(sel[hit])
         out_idx.append(pos[hit])
-    return KernelMap(n, coarse_keys.numel(), volume, in_idx, out_idx)
+    return KernelMap(n, coarse_keys.numel(), volume, (in_idx, out_idx))
