@@ -7,13 +7,17 @@ blocks of two SubMConv3d, a stride-2 conv after each; BatchNorm and ReLU; same w
 engine, checks that both give the same output, and times them in alternating passes on the real
 KITTI scan (voxelization and kernel maps included). The headline figure is the median over the
 pairs of consecutive passes of their time ratio, which a load change disturbs least.
+`--ref torch-ops` compares the current engine with itself run on torch ops alone (the CUDA path,
+without the native CPU code).
 
     python benchmarks/engine_ab.py --ref HEAD~3 --threads 1 --voxel-size 0.4 --json bench-results/engine_ab.json
+    python benchmarks/engine_ab.py --ref torch-ops
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import statistics
 import subprocess
@@ -45,7 +49,7 @@ def engine_at(rev: str, folder: Path):
     package = folder / "ref_sparse"
     package.mkdir()
     for name in files:
-        if name.endswith(".py"):
+        if name.endswith((".py", ".cpp")):
             text = subprocess.run(git + ["show", f"{rev}:{PACKAGE}/{name}"], check=True,
                                   capture_output=True, text=True).stdout
             (package / name).write_text(text)
@@ -78,7 +82,8 @@ def one_pass(sp, net, points: torch.Tensor, voxel_size: float, train: bool) -> t
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ref", required=True, help="git revision of the engine to compare with")
+    parser.add_argument("--ref", required=True,
+                        help="git revision of the engine to compare with, or torch-ops (this engine on torch ops alone)")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--voxel-size", type=float, default=VOXEL_SIZE)
     parser.add_argument("--train", action="store_true", help="time forward + backward instead of the forward")
@@ -91,20 +96,30 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     points = filter_points(read_scan(HEADLINE_SCAN), MIN_RANGE)
     with tempfile.TemporaryDirectory() as tmp:
-        engines = {"ref": engine_at(args.ref, Path(tmp)), "current": sparse}
+        engines = {"ref": sparse if args.ref == "torch-ops" else engine_at(args.ref, Path(tmp)), "current": sparse}
+        modes = {"ref": sparse.native.torch_ops_only if args.ref == "torch-ops" else contextlib.nullcontext,
+                 "current": contextlib.nullcontext}
         nets = {name: stack(sp, args.train) for name, sp in engines.items()}
-        outs = {name: one_pass(sp, nets[name], points, args.voxel_size, args.train) for name, sp in engines.items()}
+
+        def run(name):
+            with modes[name]():
+                return one_pass(engines[name], nets[name], points, args.voxel_size, args.train)
+
+        outs = {name: run(name) for name in engines}
         same = bool(torch.equal(outs["ref"], outs["current"]))
+        diff = float((outs["ref"] - outs["current"]).abs().max()) if outs["ref"].numel() else 0.0
+        scale = float(outs["ref"].abs().max()) if outs["ref"].numel() else 0.0
         times: dict[str, list[float]] = {"ref": [], "current": []}
         for i in range(args.passes):
             for name in ("ref", "current") if i % 2 else ("current", "ref"):  # neither always goes first
                 start = time.perf_counter()
-                one_pass(engines[name], nets[name], points, args.voxel_size, args.train)
+                run(name)
                 times[name].append((time.perf_counter() - start) * 1e3)
     ratios = np.array(times["current"]) / np.array(times["ref"])
     report = {
         "benchmark": "engine_ab", "ref_revision": args.ref, "threads": args.threads, "voxel_size_m": args.voxel_size,
         "pass": "forward+backward" if args.train else "forward", "passes": args.passes, "same_output": same,
+        "max_abs_diff": diff, "output_max_abs": scale,
         **{name: {"median_ms": statistics.median(t), "p10_ms": float(np.percentile(t, 10)), "min_ms": min(t)}
            for name, t in times.items()},
         "paired_ratio_median": float(np.median(ratios)),
@@ -112,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{report['pass']}, {args.threads} thread(s), {args.voxel_size} m voxels, {args.passes} passes each: "
           f"{args.ref} {report['ref']['median_ms']:.1f} ms, current {report['current']['median_ms']:.1f} ms "
           f"(medians); current / {args.ref} = {report['paired_ratio_median']:.3f} (median of paired ratios); "
-          f"same output: {same}")
+          f"same output: {same} (largest difference {diff:.2e} on outputs up to {scale:.3g})")
     if args.json:
         write_json(args.json, report)
     return 0

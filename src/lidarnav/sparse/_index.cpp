@@ -6,6 +6,7 @@
 // one radix sort; none allocates more than the caller's sizes.
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <limits>
@@ -45,77 +46,104 @@ void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bit
   }
 }
 
-template <typename U, typename K>
-int64_t unique_sorted(const K* keys, int64_t n, K lo, int bits, K* uniq, int64_t* inverse) {
-  std::vector<U> val(n), val2(n);
-  std::vector<int32_t> idx(n), idx2(n);
-  for (int64_t i = 0; i < n; ++i) {
-    val[i] = static_cast<U>(static_cast<uint64_t>(keys[i]) - static_cast<uint64_t>(lo));
-    idx[i] = static_cast<int32_t>(i);
+// The rows of `keys` in stable sorted order (radix sort on the key offsets from the minimum):
+// order[i] is the i-th row, and first[u] the place in `order` where unique key u starts, u < the
+// returned count (first has a last entry n). n < 2^31.
+template <typename K>
+int64_t sorted_runs(const K* keys, int64_t n, std::vector<int32_t>& order, std::vector<int64_t>& first) {
+  order.resize(n);
+  first.clear();
+  if (n == 0) {
+    first.push_back(0);
+    return 0;
   }
-  radix_sort(val.data(), idx.data(), val2.data(), idx2.data(), n, bits);
-  int64_t m = -1;
-  for (int64_t i = 0; i < n; ++i) {
-    if (i == 0 || val[i] != val[i - 1]) uniq[++m] = static_cast<K>(static_cast<uint64_t>(lo) + val[i]);
-    inverse[idx[i]] = m;
-  }
-  return m + 1;
+  const auto [lo_it, hi_it] = std::minmax_element(keys, keys + n);
+  const uint64_t lo = static_cast<uint64_t>(*lo_it);
+  const uint64_t range = static_cast<uint64_t>(*hi_it) - lo;
+  const int bits = range == 0 ? 0 : 64 - __builtin_clzll(range);
+  std::vector<int32_t> idx2(n);
+  auto runs = [&](auto zero) {
+    using U = decltype(zero);
+    std::vector<U> val(n), val2(n);
+    for (int64_t i = 0; i < n; ++i) {
+      val[i] = static_cast<U>(static_cast<uint64_t>(keys[i]) - lo);
+      order[i] = static_cast<int32_t>(i);
+    }
+    radix_sort(val.data(), order.data(), val2.data(), idx2.data(), n, bits);
+    for (int64_t i = 0; i < n; ++i)
+      if (i == 0 || val[i] != val[i - 1]) first.push_back(i);
+  };
+  if (bits <= 32) runs(uint32_t{});
+  else runs(uint64_t{});
+  first.push_back(n);
+  return static_cast<int64_t>(first.size()) - 1;
 }
 
 // Sorted unique keys and the row of every key among them: torch.unique(sorted=True,
-// return_inverse=True). Returns the number of unique keys; n < 2^31.
+// return_inverse=True). Returns the number of unique keys.
 template <typename K>
 int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse) {
-  if (n == 0) return 0;
-  const auto [lo_it, hi_it] = std::minmax_element(keys, keys + n);
-  const uint64_t range = static_cast<uint64_t>(*hi_it) - static_cast<uint64_t>(*lo_it);
-  const int bits = range == 0 ? 0 : 64 - __builtin_clzll(range);
-  if (bits <= 32) return unique_sorted<uint32_t>(keys, n, *lo_it, bits, uniq, inverse);
-  return unique_sorted<uint64_t>(keys, n, *lo_it, bits, uniq, inverse);
-}
-
-// One run of consecutive deltas d, d + 1, ..., d + len - 1 (the z offsets of one (x, y) column of
-// a kernel, z being the fastest digit of a key) over sites [lo, hi); the row of key keys[i] + d + m
-// goes to out[i * kv + m]. `keys` ends in `len` + 1 sentinels above every query. A merge walk
-// finds where keys[i] + d would sit; keys are unique integers, so key keys[i] + d + m can only be
-// in one of the next m + 1 slots. The walk's first steps and the slot checks are branch-free: the
-// walk's branch is what costs on random sites.
-void search_run(const int64_t* keys, int64_t n, int64_t d, int64_t len, int64_t lo, int64_t hi, int32_t* out,
-                int64_t kv) {
-  int64_t p = std::lower_bound(keys, keys + n, keys[lo] + d) - keys;
-  for (int64_t i = lo; i < hi; ++i) {
-    const int64_t q = keys[i] + d;
-    p += keys[p] < q;
-    p += keys[p] < q;
-    while (keys[p] < q) ++p;
-    for (int64_t m = 0; m < len; ++m) {
-      int64_t row = n;
-      for (int64_t t = 0; t <= m; ++t) row = keys[p + t] == q + m ? p + t : row;
-      out[i * kv + m] = static_cast<int32_t>(row);
-    }
+  std::vector<int32_t> order;
+  std::vector<int64_t> first;
+  const int64_t m = sorted_runs(keys, n, order, first);
+  for (int64_t u = 0; u < m; ++u) {
+    uniq[u] = keys[order[first[u]]];
+    for (int64_t i = first[u]; i < first[u + 1]; ++i) inverse[order[i]] = u;
   }
+  return m;
 }
 
 // The gather table [n, kv] of a submanifold conv over sorted unique keys: out[i * kv + j] is the
 // row of key keys[i] + deltas[j], or n where there is none (deltas in kernel order, so ascending).
-// Runs of consecutive deltas share one walk; the sites are split between `threads` OpenMP threads
-// (each entry is written once, so the result does not depend on the split).
+// Deltas come in runs d, d + 1, ..., d + len - 1 (the z offsets of one (x, y) column of the
+// kernel, z being the fastest digit of a key), and each run has one merge walk: its pointer finds
+// where keys[i] + d would sit, and since keys are unique integers, key keys[i] + d + m can only be
+// in one of the next m + 1 slots. Site by site, all walks advance together, so each row of the
+// table is written once, whole. The walks' first steps and the slot checks are branch-free (the
+// walk's branch is what costs on random sites); `keys` gets kMaxRun + 1 sentinels above every
+// query. The sites are split between `threads` OpenMP threads (each entry is written once, so the
+// result does not depend on the split).
 template <typename K>
-void neighbour_table(const K* keys, int64_t n, const int64_t* deltas, int64_t kv, int32_t* out, int threads) {
+void neighbour_table(const K* keys_in, int64_t n, const int64_t* deltas, int64_t kv, int32_t* out, int threads) {
   if (n == 0) return;
-  std::vector<std::pair<int64_t, int64_t>> runs;  // (first delta index, length)
+  std::vector<int64_t> run_delta, run_first, run_len;
   for (int64_t j = 0; j < kv; ++j) {
-    if (!runs.empty() && deltas[j] == deltas[j - 1] + 1 && runs.back().second < kMaxRun) ++runs.back().second;
-    else runs.emplace_back(j, 1);
+    if (!run_len.empty() && deltas[j] == deltas[j - 1] + 1 && run_len.back() < kMaxRun) {
+      ++run_len.back();
+    } else {
+      run_delta.push_back(deltas[j]);
+      run_first.push_back(j);
+      run_len.push_back(1);
+    }
   }
-  std::vector<int64_t> padded(keys, keys + n);
+  const int64_t runs = static_cast<int64_t>(run_len.size());
+  std::vector<int64_t> padded(keys_in, keys_in + n);
   padded.resize(n + kMaxRun + 1, std::numeric_limits<int64_t>::max());
+  const int64_t* keys = padded.data();
   threads = n < 4096 ? 1 : std::max(1, threads);
 #pragma omp parallel for num_threads(threads) schedule(static, 1)
   for (int t = 0; t < threads; ++t) {
     const int64_t lo = n * t / threads, hi = n * (t + 1) / threads;
     if (lo == hi) continue;
-    for (const auto& [j, len] : runs) search_run(padded.data(), n, deltas[j], len, lo, hi, out + j, kv);
+    std::vector<int64_t> p(runs);
+    for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
+    for (int64_t i = lo; i < hi; ++i) {
+      int32_t* row = out + i * kv;
+      for (int64_t r = 0; r < runs; ++r) {
+        const int64_t q = keys[i] + run_delta[r];
+        int64_t pr = p[r];
+        pr += keys[pr] < q;
+        pr += keys[pr] < q;
+        while (keys[pr] < q) ++pr;
+        p[r] = pr;
+        int32_t* dst = row + run_first[r];
+        for (int64_t m = 0; m < run_len[r]; ++m) {
+          int64_t hit = n;
+          for (int64_t t2 = 0; t2 <= m; ++t2) hit = keys[pr + t2] == q + m ? pr + t2 : hit;
+          dst[m] = static_cast<int32_t>(hit);
+        }
+      }
+    }
   }
 }
 
@@ -142,6 +170,9 @@ int64_t bin_order(const K* keys, int64_t n, int64_t bins, int64_t* order, int64_
 // Eight floats in one register (GCC/Clang vector extension); the unaligned alias loads from rows.
 typedef float v8 __attribute__((vector_size(32)));
 typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));
+// One float in all eight lanes: a single broadcast load (0 + v, the other spelling, costs an add
+// on the FMA ports).
+inline v8 splat(float v) { return v8{v, v, v, v, v, v, v, v}; }
 
 // out[s, :] = sum over the pairs (k, r) of output s of x[r, :] @ w[k], the pairs of s being
 // (lists[2 e], lists[2 e + 1]) for ptr[s] <= e < ptr[s + 1] (ln_row_ptr). Every output
@@ -167,14 +198,14 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
       for (; c + P <= cin; c += P) {
 #pragma GCC unroll 8
         for (int p = 0; p < P; ++p) {
-          const v8 v = v8{} + xr[c + p];
+          const v8 v = splat(xr[c + p]);
           const float* wc = wk + (c + p) * cout;
 #pragma GCC unroll 8
           for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
         }
       }
       for (; c < cin; ++c) {
-        const v8 v = v8{} + xr[c];
+        const v8 v = splat(xr[c]);
         const float* wc = wk + c * cout;
 #pragma GCC unroll 8
         for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
@@ -227,14 +258,14 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
         for (; c + P <= cin; c += P) {
 #pragma GCC unroll 8
           for (int p = 0; p < P; ++p) {
-            const v8 v = v8{} + xr[c + p];
+            const v8 v = splat(xr[c + p]);
             const float* wc = wk + (c + p) * cout;
 #pragma GCC unroll 8
             for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
           }
         }
         for (; c < cin; ++c) {
-          const v8 v = v8{} + xr[c];
+          const v8 v = splat(xr[c]);
           const float* wc = wk + c * cout;
 #pragma GCC unroll 8
           for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
@@ -279,6 +310,54 @@ void conv_rows_any(const float* x, int64_t cin, const int64_t* ptr, const int32_
         for (int64_t o = 0; o < width; ++o) dst[o] += xr[c] * wc[o];
       }
     }
+  }
+}
+
+// One task of the weight gradient: the output-channel tile [o0, o0 + NB * 8) of dw[k] over the
+// pairs [lo, hi) of offset k (pair e: output s = cols[2 e], input r = cols[2 e + 1], in output
+// order). The pairs are taken in blocks small enough for L1 (their rows are read from memory
+// once), and within a block, CB input channels at a time, CB x NB registers holding that part
+// of the tile. One thread per task and a fixed pair order: the bits do not depend on the thread
+// count.
+constexpr int64_t kPairBlock = 256;
+template <int CB, int NB>
+void weight_grad_tile(const float* x, int64_t cin, const float* grad, int64_t cout, const int32_t* cols,
+                      int64_t lo, int64_t hi, int64_t o0, float* dwk) {
+  const int64_t cfull = cin / CB * CB;
+  for (int64_t c = 0; c < cin; ++c)
+    for (int64_t o = o0; o < o0 + NB * 8; ++o) dwk[c * cout + o] = 0.0f;
+  for (int64_t blk = lo; blk < hi; blk += kPairBlock) {
+    const int64_t bhi = std::min(hi, blk + kPairBlock);
+    for (int64_t c0 = 0; c0 < cfull; c0 += CB) {
+      v8 acc[CB][NB];
+#pragma GCC unroll 8
+      for (int c = 0; c < CB; ++c)
+#pragma GCC unroll 8
+        for (int b = 0; b < NB; ++b) acc[c][b] = *reinterpret_cast<const v8u*>(dwk + (c0 + c) * cout + o0 + 8 * b);
+      for (int64_t e = blk; e < bhi; ++e) {
+        const float* g = grad + static_cast<int64_t>(cols[2 * e]) * cout + o0;
+        const float* xr = x + static_cast<int64_t>(cols[2 * e + 1]) * cin + c0;
+        v8 gv[NB];
+#pragma GCC unroll 8
+        for (int b = 0; b < NB; ++b) gv[b] = *reinterpret_cast<const v8u*>(g + 8 * b);
+#pragma GCC unroll 8
+        for (int c = 0; c < CB; ++c) {
+          const v8 v = splat(xr[c]);
+#pragma GCC unroll 8
+          for (int b = 0; b < NB; ++b) acc[c][b] += v * gv[b];
+        }
+      }
+#pragma GCC unroll 8
+      for (int c = 0; c < CB; ++c)
+#pragma GCC unroll 8
+        for (int b = 0; b < NB; ++b) *reinterpret_cast<v8u*>(dwk + (c0 + c) * cout + o0 + 8 * b) = acc[c][b];
+    }
+    for (int64_t c = cfull; c < cin; ++c)  // input channels past the last whole CB
+      for (int64_t e = blk; e < bhi; ++e) {
+        const float v = x[static_cast<int64_t>(cols[2 * e + 1]) * cin + c];
+        const float* g = grad + static_cast<int64_t>(cols[2 * e]) * cout + o0;
+        for (int64_t o = 0; o < NB * 8; ++o) dwk[c * cout + o0 + o] += v * g[o];
+      }
   }
 }
 
@@ -387,6 +466,128 @@ void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t
   }
   c0 += (cout - c0) / 8 * 8;
   if (c0 < cout) conv_rows_any(x, cin, ptr, lists, n_out, w, cout, c0, cout - c0, out, t);
+}
+
+// Voxels of points [n, c] (x, y, z first) at `voxel_size`: coords [m, 3] = unique floor(xyz / size)
+// in lexicographic order, feats [m, c] the mean of each voxel's points (summed in point order,
+// as a serial index_add would), inverse [n] the voxel of every point; the outputs have room for
+// m = n. Returns m, or -1 if a voxel coordinate reaches 2^30 (int32 keys and coords stay exact).
+int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size, int32_t* coords, float* feats,
+                    int64_t* inverse) {
+  std::vector<int32_t> grid(3 * n);
+  int64_t lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0};
+  for (int64_t i = 0; i < n; ++i)
+    for (int a = 0; a < 3; ++a) {
+      const float g = std::floor(points[i * c + a] / voxel_size);
+      if (!(std::fabs(g) < 1073741824.0f)) return -1;
+      const int64_t v = static_cast<int64_t>(g);
+      grid[3 * i + a] = static_cast<int32_t>(v);
+      lo[a] = i == 0 ? v : std::min(lo[a], v);
+      hi[a] = i == 0 ? v : std::max(hi[a], v);
+    }
+  // exact mixed-radix keys over the bounding box, lexicographic in (x, y, z)
+  const int64_t ry = hi[1] - lo[1] + 1, rz = hi[2] - lo[2] + 1;
+  std::vector<int64_t> keys(n);
+  for (int64_t i = 0; i < n; ++i)
+    keys[i] = ((grid[3 * i] - lo[0]) * ry + grid[3 * i + 1] - lo[1]) * rz + grid[3 * i + 2] - lo[2];
+  std::vector<int32_t> order;
+  std::vector<int64_t> first;
+  const int64_t m = sorted_runs(keys.data(), n, order, first);
+  for (int64_t u = 0; u < m; ++u)
+    for (int64_t e = first[u]; e < first[u + 1]; ++e) inverse[order[e]] = u;
+  // in point order (sequential reads; each voxel's sum in point order, as a serial index_add)
+  std::fill(feats, feats + m * c, 0.0f);
+  for (int64_t i = 0; i < n; ++i) {
+    const int64_t u = inverse[i];
+    for (int a = 0; a < 3; ++a) coords[3 * u + a] = grid[3 * i + a];
+    for (int64_t a = 0; a < c; ++a) feats[u * c + a] += points[i * c + a];
+  }
+  for (int64_t u = 0; u < m; ++u) {
+    const float count = static_cast<float>(first[u + 1] - first[u]);
+    for (int64_t a = 0; a < c; ++a) feats[u * c + a] /= count;
+  }
+  return m;
+}
+
+// The stride-`factor` grid over sites coords [n, 4] (batch, x, y, z): coarse [m, 4] the unique
+// (b, floor(x / f), floor(y / f), floor(z / f)) in lexicographic order, keys [m] their packed
+// keys (sum of (coord - lo[d]) * place[d], the coarse CoordPacker's), inverse [n] the coarse row
+// of every site; outputs have room for m = n. Returns m.
+int64_t ln_coarsen(const int32_t* coords, int64_t n, int64_t factor, const int64_t* lo, const int64_t* place,
+                   int32_t* coarse, int64_t* keys_out, int64_t* inverse) {
+  auto floor_div = [factor](int64_t v) { return v >= 0 ? v / factor : -((-v + factor - 1) / factor); };
+  std::vector<int64_t> keys(n);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t key = (coords[4 * i] - lo[0]) * place[0];
+    for (int a = 1; a < 4; ++a) key += (floor_div(coords[4 * i + a]) - lo[a]) * place[a];
+    keys[i] = key;
+  }
+  std::vector<int32_t> order;
+  std::vector<int64_t> first;
+  const int64_t m = sorted_runs(keys.data(), n, order, first);
+  for (int64_t u = 0; u < m; ++u) {
+    const int64_t i0 = order[first[u]];
+    keys_out[u] = keys[i0];
+    coarse[4 * u] = coords[4 * i0];
+    for (int a = 1; a < 4; ++a) coarse[4 * u + a] = static_cast<int32_t>(floor_div(coords[4 * i0 + a]));
+    for (int64_t e = first[u]; e < first[u + 1]; ++e) inverse[order[e]] = u;
+  }
+  return m;
+}
+
+// The gather table of the transposed conv [n_in, kv]: out[i * kv + k] = o where table(o, k) = i
+// (each input feeds at most one output per offset), n_out where none; absent entries go to the
+// scratch row n_in (out has n_in + 1 rows). Sequential reads of the table, one thread.
+void ln_transpose_table(const int32_t* table, int64_t ts, int64_t tk, int64_t n_out, int64_t kv, int64_t n_in,
+                        int32_t* out) {
+  std::fill(out, out + (n_in + 1) * kv, static_cast<int32_t>(n_out));
+  for (int64_t o = 0; o < n_out; ++o)
+    for (int64_t k = 0; k < kv; ++k) {
+      const int64_t i = std::min<int64_t>(table[o * ts + k * tk], n_in);
+      out[i * kv + k] = static_cast<int32_t>(o);
+    }
+}
+
+// The CSR pairs of ln_row_ptr / ln_row_pairs regrouped offset by offset (a counting sort on the
+// offset, stable, so each offset's pairs stay in output order): ptr [kv + 1], then the
+// (output s, input r) pairs of offset k at cols[2 ptr[k] ...].
+void ln_offset_pairs(const int64_t* row_ptr, const int32_t* pairs, int64_t n_out, int64_t kv, int64_t* ptr,
+                     int32_t* cols) {
+  const int64_t total = row_ptr[n_out];
+  std::vector<int64_t> next(kv + 1, 0);
+  for (int64_t e = 0; e < total; ++e) ++next[pairs[2 * e] + 1];
+  for (int64_t k = 0; k < kv; ++k) next[k + 1] += next[k];
+  std::copy(next.begin(), next.end(), ptr);
+  for (int64_t s = 0; s < n_out; ++s)
+    for (int64_t e = row_ptr[s]; e < row_ptr[s + 1]; ++e) {
+      const int64_t slot = next[pairs[2 * e]]++;
+      cols[2 * slot] = static_cast<int32_t>(s);
+      cols[2 * slot + 1] = pairs[2 * e + 1];
+    }
+}
+
+// The weight gradient of a conv over its offset-by-offset pairs (ln_col_ptr): dw[k] = sum over the
+// pairs (s, r) of offset k of x[r]^T grad[s], [kv, cin, cout], in tasks of (offset, 16 output
+// channels) spread over the threads; output channels past the last whole 8 one by one.
+void ln_weight_grad(const float* x, int64_t cin, const float* grad, int64_t cout, const int64_t* ptr,
+                    const int32_t* cols, int64_t kv, float* dw, int64_t threads) {
+  const int64_t oblocks = (cout + 15) / 16;
+#pragma omp parallel for num_threads(static_cast<int>(std::max<int64_t>(1, threads))) schedule(dynamic, 1)
+  for (int64_t task = 0; task < kv * oblocks; ++task) {
+    const int64_t k = task / oblocks, o0 = task % oblocks * 16;
+    float* dwk = dw + k * cin * cout;
+    const int64_t lo = ptr[k], hi = ptr[k + 1];
+    const int64_t width = std::min<int64_t>(16, cout - o0);
+    if (width == 16) weight_grad_tile<4, 2>(x, cin, grad, cout, cols, lo, hi, o0, dwk);
+    else if (width >= 8) weight_grad_tile<8, 1>(x, cin, grad, cout, cols, lo, hi, o0, dwk);
+    for (int64_t o = o0 + width / 8 * 8; o < o0 + width; ++o)
+      for (int64_t c = 0; c < cin; ++c) {
+        float sum = 0.0f;
+        for (int64_t e = lo; e < hi; ++e)
+          sum += x[static_cast<int64_t>(cols[2 * e + 1]) * cin + c] * grad[static_cast<int64_t>(cols[2 * e]) * cout + o];
+        dwk[c * cout + o] = sum;
+      }
+  }
 }
 
 }  // extern "C"

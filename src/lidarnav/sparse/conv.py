@@ -137,6 +137,10 @@ def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> tor
 
 
 def _conv_backward(x, weight, kmap, grad_out, need_x: bool, need_w: bool):
+    if native.convolves(grad_out, weight):  # the input gradient is the transposed conv
+        grad_x = native.list_conv(grad_out, kmap.transposed().row_lists(), weight.transpose(1, 2)) if need_x else None
+        grad_w = native.weight_grad(x, grad_out, kmap.offset_lists()) if need_w else None
+        return grad_x, grad_w
     plan = kmap.plan()
     grad_x = grad_w = None
     if plan is not None:

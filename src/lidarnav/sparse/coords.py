@@ -87,6 +87,9 @@ def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
     coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)).
     """
     coarse_packer = packer.coarsened(factor)
+    if native.available(coords):
+        coarse, keys, inverse = native.coarsen(coords, factor, coarse_packer.lo, coarse_packer.place)
+        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
     keys, inverse = native.unique_inverse(coarse_packer.pack(coarse))
@@ -113,6 +116,8 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     # a column sum is finite exactly when every entry is (barring float overflow, checked exactly)
     if not bool(torch.isfinite(points.sum(0)).all()) and not bool(torch.isfinite(points).all()):
         raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
+    if native.available(points) and points.dtype == torch.float32:
+        return native.voxelize(points, voxel_size)
     grid = torch.floor(points[:, :3] / voxel_size)
     # column by column: a reduction over dim 0 of the narrow [N, 3] is twice as slow
     lo, hi = zip(*(torch.aminmax(grid[:, i]) for i in range(3)))

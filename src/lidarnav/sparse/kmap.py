@@ -121,12 +121,14 @@ class KernelMap:
 
     def __init__(self, n_in: int, n_out: int, kernel_volume: int,
                  pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | Callable,
-                 identity: int | None = None, mirrored: bool = False, table: Callable | None = None):
+                 identity: int | None = None, mirrored: bool = False, table: Callable | None = None,
+                 lists: Callable | None = None):
         self.n_in, self.n_out, self.kernel_volume = n_in, n_out, kernel_volume
         self.identity, self.mirrored = identity, mirrored
         self._pairs = pairs
         self._table = table
-        self._lists = None
+        self._lists = lists
+        self._offset_lists = None
         self._plan: ExecPlan | None = None
         self._transposed: KernelMap | None = None
 
@@ -164,9 +166,18 @@ class KernelMap:
 
     def row_lists(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The table's pairs row by row (native.row_lists), for the native forward; cached."""
+        if callable(self._lists):
+            self._lists = self._lists()
         if self._lists is None:
             self._lists = native.row_lists(self.table(), self.n_in)
         return self._lists
+
+    def offset_lists(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The row lists' pairs offset by offset (native.offset_lists), for the native weight
+        gradient; cached."""
+        if self._offset_lists is None:
+            self._offset_lists = native.offset_lists(self.row_lists(), self.kernel_volume)
+        return self._offset_lists
 
     @property
     def pair_counts(self) -> list[int]:
@@ -183,8 +194,13 @@ class KernelMap:
     def transposed(self) -> "KernelMap":
         """The map of the transposed convolution (the same pairs, in and out swapped); cached."""
         if self._transposed is None:
-            self._transposed = KernelMap(self.n_out, self.n_in, self.kernel_volume,
-                                         lambda: (self.out_idx, self.in_idx), self.identity, self.mirrored)
+            kv = self.kernel_volume
+            if self.mirrored:  # input i feeds output o at offset k exactly when o reads i at k^3 - 1 - k
+                table, lists = (lambda: self.table().flip(1)), (lambda: _mirrored_lists(self.row_lists(), kv))
+            else:
+                table, lists = (lambda: transpose_table(self.table(), self.n_in)), None
+            self._transposed = KernelMap(self.n_out, self.n_in, kv, lambda: (self.out_idx, self.in_idx),
+                                         self.identity, self.mirrored, table=table, lists=lists)
             self._transposed._transposed = self
         return self._transposed
 
@@ -234,6 +250,29 @@ class KernelMap:
             mirrored=self.mirrored,
         )
         return self._plan
+
+
+def _mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The row lists of a mirrored map's transpose: the same rows and pairs, offset k read as
+    k^3 - 1 - k (so each row's pairs run in descending offset order: a fixed order all the same)."""
+    ptr, pairs = lists
+    mirrored = pairs.clone()
+    mirrored[:, 0] = kernel_volume - 1 - pairs[:, 0]
+    return ptr, mirrored
+
+
+def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
+    """The gather table [n_in, k^3] of the transposed conv of a gather table [n_out, k^3] (entries
+    >= n_in none): the output each input feeds at each offset, n_out where none."""
+    if native.available(table):
+        return native.transpose_table(table, n_in)
+    n_out, kv = table.shape
+    out = torch.full((n_in + 1) * kv, n_out, dtype=torch.int32, device=table.device)
+    slots = table.long().clamp_(max=n_in) * kv + torch.arange(kv, device=table.device)
+    rows = torch.arange(n_out, dtype=torch.int32, device=table.device)[:, None].expand(n_out, kv)
+    mask = table < n_in
+    out[slots[mask]] = rows[mask]
+    return out.view(n_in + 1, kv)[:n_in]
 
 
 def _empty_index(device) -> torch.Tensor:

@@ -84,12 +84,15 @@ def _library() -> ctypes.CDLL | None:
             raise OSError("no C++ compiler found (set CXX)")
         lib = ctypes.CDLL(str(_build(compiler)))
     except (OSError, subprocess.CalledProcessError) as err:
-        detail = err.stderr.strip().splitlines()[-1] if isinstance(err, subprocess.CalledProcessError) and err.stderr else err
+        lines = err.stderr.splitlines() if isinstance(err, subprocess.CalledProcessError) and err.stderr else []
+        detail = next((line for line in lines if "error" in line), lines[-1] if lines else err)
         warnings.warn(f"lidarnav.sparse: native index primitives unavailable ({detail}); "
                       "using torch ops, which are slower on CPU", RuntimeWarning, stacklevel=3)
         return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     for name, args, res in [
+        ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr], i64),
+        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr], i64),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr], i64),
         ("ln_neighbour_table_i32", [ptr, i64, ptr, i64, ptr, i64], None),
@@ -99,6 +102,9 @@ def _library() -> ctypes.CDLL | None:
         ("ln_row_ptr", [ptr, i64, i64, i64, i64, i64, ptr, i64], None),
         ("ln_row_pairs", [ptr, i64, i64, i64, i64, i64, ptr, ptr, i64], None),
         ("ln_list_conv", [ptr, i64, ptr, ptr, i64, i64, ptr, i64, ptr, i64], None),
+        ("ln_transpose_table", [ptr, i64, i64, i64, i64, i64, ptr], None),
+        ("ln_offset_pairs", [ptr, ptr, i64, i64, ptr, ptr], None),
+        ("ln_weight_grad", [ptr, i64, ptr, i64, ptr, ptr, i64, ptr, i64], None),
         ("ln_bin_order_i32", [ptr, i64, i64, ptr, ptr], i64),
         ("ln_bin_order_i64", [ptr, i64, i64, ptr, ptr], i64),
     ]:
@@ -151,6 +157,35 @@ def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     inverse = torch.empty(n, dtype=torch.int64)
     m = getattr(_library(), f"ln_unique_inverse_{_SUFFIX[keys.dtype]}")(_p(keys), n, _p(uniq), _p(inverse))
     return uniq[:m].clone(), inverse
+
+
+def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Native only (coords.voxelize has the torch path and the checks): finite float32 points
+    [N, C] -> (coords int32 [M, 3], mean feats [M, C], inverse int64 [N]), the same as the torch
+    path, bit for bit."""
+    points = _contiguous(points)
+    n, c = points.shape
+    coords = torch.empty(n, 3, dtype=torch.int32)
+    feats = torch.empty(n, c, dtype=torch.float32)
+    inverse = torch.empty(n, dtype=torch.int64)
+    m = _library().ln_voxelize(_p(points), n, c, voxel_size, _p(coords), _p(feats), _p(inverse))
+    if m < 0:
+        raise ValueError("points too far from the origin for int32 voxel coordinates")
+    return coords[:m].clone(), feats[:m].clone(), inverse
+
+
+def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Native only (coords.coarse_keys has the torch path): the stride-`factor` grid over sites
+    [N, 4] int32: (coarse coords [M, 4] int32 in key order, their int64 keys
+    sum((coord - lo) * place), the coarse row of every site)."""
+    coords = _contiguous(coords, torch.int32)
+    n = coords.shape[0]
+    coarse = torch.empty(n, 4, dtype=torch.int32)
+    keys = torch.empty(n, dtype=torch.int64)
+    inverse = torch.empty(n, dtype=torch.int64)
+    lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
+    m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse))
+    return coarse[:m].clone(), keys[:m].clone(), inverse
 
 
 def neighbour_table(keys: torch.Tensor, deltas: list[int]) -> torch.Tensor:
@@ -218,3 +253,34 @@ def list_conv(x: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor], weight:
     _library().ln_list_conv(_p(x), x.shape[1], _p(ptr), _p(pairs), n_out, weight.shape[0], _p(weight), cout,
                             _p(out), torch.get_num_threads())
     return out
+
+
+def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
+    """Native only: the gather table [n_in, kv] of the transposed conv of `table` [n_out, kv]
+    (entries >= n_in none): entry (i, k) the output that input i feeds at offset k, n_out where none."""
+    n_out, kv = table.shape
+    out = torch.empty(n_in + 1, kv, dtype=torch.int32)
+    _library().ln_transpose_table(_p(table), table.stride(0), table.stride(1), n_out, kv, n_in, _p(out))
+    return out[:n_in]
+
+
+def offset_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native only: the pairs of row_lists regrouped offset by offset: pointers int64 [kv + 1] and
+    the (output row, input row) pairs int32 [pairs, 2], each offset's in output order."""
+    row_ptr, pairs = lists
+    ptr = torch.empty(kernel_volume + 1, dtype=torch.int64)
+    cols = torch.empty(pairs.shape[0], 2, dtype=torch.int32)
+    _library().ln_offset_pairs(_p(row_ptr), _p(pairs), row_ptr.numel() - 1, kernel_volume, _p(ptr), _p(cols))
+    return ptr, cols
+
+
+def weight_grad(x: torch.Tensor, grad: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """Native only: [kv, Cin, Cout], offset k's sum over its pairs (s, r) (offset_lists) of
+    x[r]^T grad[s], float32; one thread per (offset, channel tile), pairs in a fixed order (the
+    same bits at any thread count)."""
+    x, grad = x.contiguous(), grad.contiguous()
+    ptr, cols = lists
+    dw = torch.empty(ptr.numel() - 1, x.shape[1], grad.shape[1], dtype=torch.float32)
+    _library().ln_weight_grad(_p(x), x.shape[1], _p(grad), grad.shape[1], _p(ptr), _p(cols), ptr.numel() - 1,
+                              _p(dw), torch.get_num_threads())
+    return dw
