@@ -67,7 +67,7 @@ def check_grads(out_sparse, out_ref, inputs_sparse, inputs_ref, gen, atol=1e-4):
         torch.testing.assert_close(a, b, atol=atol, rtol=1e-4)
 
 
-@pytest.mark.parametrize("cin,cout", [(1, 1), (3, 5), (16, 8)])
+@pytest.mark.parametrize("cin,cout", [(1, 1), (3, 5), (16, 8), (40, 72)])
 @pytest.mark.parametrize("density", [0.05, 0.3, 0.9])
 def test_submanifold_matches_dense(cin, cout, density):
     gen = torch.Generator().manual_seed(cin * 100 + int(density * 10))

@@ -254,10 +254,12 @@ class KernelMap:
 
 def _mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The row lists of a mirrored map's transpose: the same rows and pairs, offset k read as
-    k^3 - 1 - k (so each row's pairs run in descending offset order: a fixed order all the same)."""
+    k^3 - 1 - k, each row's pairs reversed so that their offsets ascend again (the native conv
+    finds a row's pairs by offset in that order)."""
     ptr, pairs = lists
-    mirrored = pairs.clone()
-    mirrored[:, 0] = kernel_volume - 1 - pairs[:, 0]
+    ends = (ptr[:-1] + ptr[1:] - 1).repeat_interleave(ptr.diff())
+    mirrored = pairs[ends - torch.arange(pairs.shape[0])]
+    mirrored[:, 0] = kernel_volume - 1 - mirrored[:, 0]
     return ptr, mirrored
 
 
