@@ -548,6 +548,16 @@ void ln_transpose_table(const int32_t* table, int64_t ts, int64_t tk, int64_t n_
     }
 }
 
+// The row pairs of a mirrored map's transpose: row s's pairs (k, r) as (kv - 1 - k, r), reversed
+// so that their offsets ascend.
+void ln_mirror_rows(const int64_t* ptr, const int32_t* pairs, int64_t n, int64_t kv, int32_t* out) {
+  for (int64_t s = 0; s < n; ++s)
+    for (int64_t e = ptr[s], f = ptr[s + 1] - 1; e < ptr[s + 1]; ++e, --f) {
+      out[2 * f] = static_cast<int32_t>(kv - 1 - pairs[2 * e]);
+      out[2 * f + 1] = pairs[2 * e + 1];
+    }
+}
+
 // The CSR pairs of ln_row_ptr / ln_row_pairs regrouped offset by offset (a counting sort on the
 // offset, stable, so each offset's pairs stay in output order): ptr [kv + 1], then the
 // (output s, input r) pairs of offset k at cols[2 ptr[k] ...].

@@ -196,7 +196,7 @@ class KernelMap:
         if self._transposed is None:
             kv = self.kernel_volume
             if self.mirrored:  # input i feeds output o at offset k exactly when o reads i at k^3 - 1 - k
-                table, lists = (lambda: self.table().flip(1)), (lambda: _mirrored_lists(self.row_lists(), kv))
+                table, lists = (lambda: self.table().flip(1)), (lambda: native.mirrored_lists(self.row_lists(), kv))
             else:
                 table, lists = (lambda: transpose_table(self.table(), self.n_in)), None
             self._transposed = KernelMap(self.n_out, self.n_in, kv, lambda: (self.out_idx, self.in_idx),
@@ -250,17 +250,6 @@ class KernelMap:
             mirrored=self.mirrored,
         )
         return self._plan
-
-
-def _mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The row lists of a mirrored map's transpose: the same rows and pairs, offset k read as
-    k^3 - 1 - k, each row's pairs reversed so that their offsets ascend again (the native conv
-    finds a row's pairs by offset in that order)."""
-    ptr, pairs = lists
-    ends = (ptr[:-1] + ptr[1:] - 1).repeat_interleave(ptr.diff())
-    mirrored = pairs[ends - torch.arange(pairs.shape[0])]
-    mirrored[:, 0] = kernel_volume - 1 - mirrored[:, 0]
-    return ptr, mirrored
 
 
 def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:

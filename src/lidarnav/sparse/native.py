@@ -104,6 +104,7 @@ def _library() -> ctypes.CDLL | None:
         ("ln_list_conv", [ptr, i64, ptr, ptr, i64, i64, ptr, i64, ptr, i64], None),
         ("ln_transpose_table", [ptr, i64, i64, i64, i64, i64, ptr], None),
         ("ln_offset_pairs", [ptr, ptr, i64, i64, ptr, ptr], None),
+        ("ln_mirror_rows", [ptr, ptr, i64, i64, ptr], None),
         ("ln_weight_grad", [ptr, i64, ptr, i64, ptr, ptr, i64, ptr, i64], None),
         ("ln_bin_order_i32", [ptr, i64, i64, ptr, ptr], i64),
         ("ln_bin_order_i64", [ptr, i64, i64, ptr, ptr], i64),
@@ -262,6 +263,16 @@ def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
     out = torch.empty(n_in + 1, kv, dtype=torch.int32)
     _library().ln_transpose_table(_p(table), table.stride(0), table.stride(1), n_out, kv, n_in, _p(out))
     return out[:n_in]
+
+
+def mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native only: the row lists of a mirrored map's transpose (input i feeds output o at offset k
+    exactly when o reads i at k^3 - 1 - k): the same rows, each pair's offset k read as
+    k^3 - 1 - k, each row's pairs reversed so that their offsets ascend (the conv relies on it)."""
+    ptr, pairs = lists
+    out = torch.empty_like(pairs)
+    _library().ln_mirror_rows(_p(ptr), _p(pairs), ptr.numel() - 1, kernel_volume, _p(out))
+    return ptr, out
 
 
 def offset_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
