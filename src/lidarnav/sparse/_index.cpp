@@ -93,19 +93,24 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse) {
   return m;
 }
 
-// The gather table [n, kv] of a submanifold conv over sorted unique keys: out[i * kv + j] is the
-// row of key keys[i] + deltas[j], or n where there is none (deltas in kernel order, so ascending).
+// The pairs of a submanifold conv over sorted unique keys, row by row in CSR form: site i reads
+// row r at offset j when keys[r] = keys[i] + deltas[j] (deltas in kernel order, so ascending);
+// ptr [n + 1], then its (j, r) pairs at pairs[2 ptr[i] ...], in offset order. Returns the pairs.
+//
 // Deltas come in runs d, d + 1, ..., d + len - 1 (the z offsets of one (x, y) column of the
 // kernel, z being the fastest digit of a key), and each run has one merge walk: its pointer finds
 // where keys[i] + d would sit, and since keys are unique integers, key keys[i] + d + m can only be
-// in one of the next m + 1 slots. Site by site, all walks advance together, so each row of the
-// table is written once, whole. The walks' first steps and the slot checks are branch-free (the
-// walk's branch is what costs on random sites); `keys` gets kMaxRun + 1 sentinels above every
-// query. The sites are split between `threads` OpenMP threads (each entry is written once, so the
-// result does not depend on the split).
+// in one of the next m + 1 slots. Site by site, all walks advance together. The walks' first steps,
+// the slot checks and the appends are branch-free (the walk's branch is what costs on random
+// sites); `keys` gets kMaxRun + 1 sentinels above every query. Each of `threads` OpenMP threads
+// takes a range of sites and writes its pairs where its sites' could be at most (kv each; `pairs`
+// has room for n kv), and the ranges are then moved together: the result does not depend on the
+// split.
 template <typename K>
-void neighbour_table(const K* keys_in, int64_t n, const int64_t* deltas, int64_t kv, int32_t* out, int threads) {
-  if (n == 0) return;
+int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr, int32_t* pairs,
+                       int threads) {
+  ptr[0] = 0;
+  if (n == 0) return 0;
   std::vector<int64_t> run_delta, run_first, run_len;
   for (int64_t j = 0; j < kv; ++j) {
     if (!run_len.empty() && deltas[j] == deltas[j - 1] + 1 && run_len.back() < kMaxRun) {
@@ -121,14 +126,17 @@ void neighbour_table(const K* keys_in, int64_t n, const int64_t* deltas, int64_t
   padded.resize(n + kMaxRun + 1, std::numeric_limits<int64_t>::max());
   const int64_t* keys = padded.data();
   threads = n < 4096 ? 1 : std::max(1, threads);
+  std::vector<int64_t> found(threads, 0);
 #pragma omp parallel for num_threads(threads) schedule(static, 1)
   for (int t = 0; t < threads; ++t) {
     const int64_t lo = n * t / threads, hi = n * (t + 1) / threads;
     if (lo == hi) continue;
     std::vector<int64_t> p(runs);
     for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
+    int32_t* dst = pairs + 2 * lo * kv;
+    int64_t e = 0;
     for (int64_t i = lo; i < hi; ++i) {
-      int32_t* row = out + i * kv;
+      const int64_t start = e;
       for (int64_t r = 0; r < runs; ++r) {
         const int64_t q = keys[i] + run_delta[r];
         int64_t pr = p[r];
@@ -136,15 +144,24 @@ void neighbour_table(const K* keys_in, int64_t n, const int64_t* deltas, int64_t
         pr += keys[pr] < q;
         while (keys[pr] < q) ++pr;
         p[r] = pr;
-        int32_t* dst = row + run_first[r];
         for (int64_t m = 0; m < run_len[r]; ++m) {
           int64_t hit = n;
           for (int64_t t2 = 0; t2 <= m; ++t2) hit = keys[pr + t2] == q + m ? pr + t2 : hit;
-          dst[m] = static_cast<int32_t>(hit);
+          dst[2 * e] = static_cast<int32_t>(run_first[r] + m);
+          dst[2 * e + 1] = static_cast<int32_t>(hit);
+          e += hit < n;
         }
       }
+      ptr[i + 1] = e - start;
     }
+    found[t] = e;
   }
+  for (int64_t i = 0; i < n; ++i) ptr[i + 1] += ptr[i];
+  for (int t = 1; t < threads; ++t) {  // each range moves left onto the end of the previous one
+    const int64_t lo = n * t / threads;
+    std::memmove(pairs + 2 * ptr[lo], pairs + 2 * lo * kv, found[t] * 2 * sizeof(int32_t));
+  }
+  return ptr[n];
 }
 
 // Stable counting sort of keys in [0, bins): order[r] is the r-th row in key order (equal keys
@@ -372,13 +389,22 @@ int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int
   return unique_inverse(keys, n, uniq, inverse);
 }
 
-void ln_neighbour_table_i32(const int32_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int32_t* out,
-                            int64_t threads) {
-  neighbour_table(keys, n, deltas, kv, out, static_cast<int>(threads));
+int64_t ln_neighbour_rows_i32(const int32_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
+                              int32_t* pairs, int64_t threads) {
+  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads));
 }
-void ln_neighbour_table_i64(const int64_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int32_t* out,
-                            int64_t threads) {
-  neighbour_table(keys, n, deltas, kv, out, static_cast<int>(threads));
+int64_t ln_neighbour_rows_i64(const int64_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
+                              int32_t* pairs, int64_t threads) {
+  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads));
+}
+
+// The gather table [n_out, kv] of CSR row pairs: entry (s, k) the input row that s reads at
+// offset k, n_in where none.
+void ln_rows_table(const int64_t* ptr, const int32_t* pairs, int64_t n_out, int64_t kv, int64_t n_in,
+                   int32_t* table) {
+  std::fill(table, table + n_out * kv, static_cast<int32_t>(n_in));
+  for (int64_t s = 0; s < n_out; ++s)
+    for (int64_t e = ptr[s]; e < ptr[s + 1]; ++e) table[s * kv + pairs[2 * e]] = pairs[2 * e + 1];
 }
 
 // The entries below n of every row of a half table [h, n].

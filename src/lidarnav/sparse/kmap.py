@@ -185,6 +185,8 @@ class KernelMap:
 
     @property
     def num_pairs(self) -> int:
+        if self._lists is not None and not callable(self._lists):  # the native row lists: no pairs to build
+            return int(self._lists[0][-1])
         return sum(self.pair_counts)
 
     def macs(self, in_channels: int, out_channels: int) -> int:
@@ -334,24 +336,6 @@ def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
                      table=lambda: neighbour_table(half).t())
 
 
-def search_table(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1) -> torch.Tensor:
-    """Native only: the gather table [n, k^3] of a submanifold conv over sorted unique `keys`,
-    by one merge walk per (x, y) column of the kernel (native.neighbour_table); the same table
-    as neighbour_table(search_half(...)).t()."""
-    if kernel_size % 2 != 1:
-        raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
-    return native.neighbour_table(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)])
-
-
-def map_from_table(table: torch.Tensor, kernel_size: int) -> KernelMap:
-    """The KernelMap of a submanifold gather table [n, k^3] (search_table): its pairs are those of
-    the half table it holds in its columns after the centre, built on first use."""
-    volume = kernel_size**3
-    n = table.shape[0]
-    return KernelMap(n, n, volume, lambda: _half_pairs(table[:, volume // 2 + 1:].t().contiguous(), volume),
-                     identity=volume // 2, mirrored=volume > 1, table=lambda: table)
-
-
 def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     centre = volume // 2
     n = half.shape[1]
@@ -375,6 +359,26 @@ def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], li
         out_idx[fwd], in_idx[fwd] = sel, nbr
         out_idx[back], in_idx[back] = nbr, sel
     return in_idx, out_idx
+
+
+def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native only: the row lists of a submanifold conv over sorted unique `keys`, by one merge
+    walk per (x, y) column of the kernel (native.neighbour_rows): the pairs of
+    neighbour_table(search_half(...)), row by row."""
+    if kernel_size % 2 != 1:
+        raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
+    return native.neighbour_rows(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)])
+
+
+def map_from_rows(lists: tuple[torch.Tensor, torch.Tensor], kernel_size: int) -> KernelMap:
+    """The KernelMap of a submanifold conv's row lists (search_rows); its gather table, and its
+    pairs (those of the half table in the table's columns after the centre), built on first use."""
+    volume = kernel_size**3
+    n = lists[0].numel() - 1
+    table = functools.lru_cache(maxsize=None)(lambda: native.rows_table(lists, volume, n))
+    return KernelMap(n, n, volume, lambda: _half_pairs(table()[:, volume // 2 + 1:].t().contiguous(), volume),
+                     identity=volume // 2, mirrored=volume > 1, table=table, lists=lambda: lists)
 
 
 def neighbour_table(half: torch.Tensor) -> torch.Tensor:

@@ -95,8 +95,9 @@ def _library() -> ctypes.CDLL | None:
         ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr], i64),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr], i64),
-        ("ln_neighbour_table_i32", [ptr, i64, ptr, i64, ptr, i64], None),
-        ("ln_neighbour_table_i64", [ptr, i64, ptr, i64, ptr, i64], None),
+        ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
+        ("ln_neighbour_rows_i64", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
+        ("ln_rows_table", [ptr, ptr, i64, i64, i64, ptr], None),
         ("ln_count_half", [ptr, i64, i64, ptr], None),
         ("ln_compact_half", [ptr, i64, i64, ptr, ptr], None),
         ("ln_row_ptr", [ptr, i64, i64, i64, i64, i64, ptr, i64], None),
@@ -189,17 +190,27 @@ def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]) 
     return coarse[:m].clone(), keys[:m].clone(), inverse
 
 
-def neighbour_table(keys: torch.Tensor, deltas: list[int]) -> torch.Tensor:
-    """Native only: [n, len(deltas)] int32, entry (i, j) the row of key keys[i] + deltas[j] in the
-    sorted unique int32 or int64 `keys`, n where absent; deltas ascending (a kernel's offsets in
-    order). Runs on torch.get_num_threads() threads (same result at any count)."""
+def neighbour_rows(keys: torch.Tensor, deltas: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native only: the row lists (see row_lists) of a submanifold conv over sorted unique int32 or
+    int64 `keys`: site i reads row r at offset j when keys[r] = keys[i] + deltas[j], deltas
+    ascending (a kernel's offsets in order). Runs on torch.get_num_threads() threads (the same
+    result at any count)."""
     keys = _contiguous(keys)
     n, kv = keys.numel(), len(deltas)
-    out = torch.empty(n, kv, dtype=torch.int32)
+    ptr = torch.empty(n + 1, dtype=torch.int64)
+    pairs = torch.empty(n * kv, 2, dtype=torch.int32)  # room for every offset; only what is found is touched
     shifts = torch.tensor(deltas, dtype=torch.int64)
-    getattr(_library(), f"ln_neighbour_table_{_SUFFIX[keys.dtype]}")(
-        _p(keys), n, _p(shifts), kv, _p(out), torch.get_num_threads())
-    return out
+    total = getattr(_library(), f"ln_neighbour_rows_{_SUFFIX[keys.dtype]}")(
+        _p(keys), n, _p(shifts), kv, _p(ptr), _p(pairs), torch.get_num_threads())
+    return ptr, pairs[:total]
+
+
+def rows_table(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int, n_in: int) -> torch.Tensor:
+    """Native only: the gather table [n_out, kv] int32 of row lists, n_in where none."""
+    ptr, pairs = lists
+    table = torch.empty(ptr.numel() - 1, kernel_volume, dtype=torch.int32)
+    _library().ln_rows_table(_p(ptr), _p(pairs), ptr.numel() - 1, kernel_volume, n_in, _p(table))
+    return table
 
 
 def compact_half(half: torch.Tensor) -> tuple[list[int], torch.Tensor, torch.Tensor]:

@@ -9,19 +9,12 @@ import torch
 from . import native
 from .coords import CoordPacker, coarse_keys
 from .kmap import (
-    KernelMap, block_codes, child_table, half_from_parent, map_from_half, map_from_table, neighbour_table, search_half,
-    search_table, strided_map,
+    KernelMap, block_codes, child_table, half_from_parent, map_from_half, map_from_rows, neighbour_table, search_half,
+    search_rows, strided_map,
 )
 
 # Submanifold 3x3x3 maps of grids with fewer sites are searched instead of read off the coarser grid.
 SEARCH_BELOW = 512
-
-
-def _tensor_rows(order: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
-    """Rows of the sorted sites (a table's entries) as rows of the tensor whose sorting
-    permutation is `order`; n, the empty entry, stays n."""
-    n = order.numel()
-    return torch.cat([order.to(torch.int32), order.new_full((1,), n, dtype=torch.int32)])[rows.long()]
 
 
 class MapCache:
@@ -61,11 +54,8 @@ class MapCache:
         kmap = self._store.get(key)
         if kmap is None:
             packer, keys, order = self._keys(stride)
-            if native.available(keys):  # the gather table by one merge walk per kernel column
-                table = search_table(keys, packer, kernel_size, dilation)
-                if order is not None:
-                    table = torch.empty_like(table).index_copy_(0, order, _tensor_rows(order, table))
-                kmap = map_from_table(table, kernel_size)
+            if native.available(keys) and order is None:  # row lists by one merge walk per kernel column
+                kmap = map_from_rows(search_rows(keys, packer, kernel_size, dilation), kernel_size)
             else:
                 kmap = map_from_half(self._half(stride, kernel_size, dilation), kernel_size)
             self._store[key] = kmap
@@ -74,7 +64,7 @@ class MapCache:
     def _half(self, stride: int, kernel_size: int, dilation: int) -> torch.Tensor:
         """Half table of a submanifold map in the tensor's rows (kmap.search_half); cached.
 
-        The torch path (natively, submanifold maps come from search_table): a 3x3x3 map of a grid
+        The torch path (natively, submanifold maps of sorted sites come from search_rows): a 3x3x3 map of a grid
         with at least SEARCH_BELOW sites is read off the stride-2 grid's neighbour table
         (kmap.half_from_parent), built the same way in turn; smaller grids, and those whose
         stride-2 grid is no smaller, are searched."""
@@ -89,8 +79,9 @@ class MapCache:
                 half = half_from_parent(codes, parent, children, self._table(2 * stride))
             else:
                 half = search_half(keys, packer, kernel_size, dilation)
-                if order is not None:
-                    half = torch.empty_like(half).index_copy_(1, order, _tensor_rows(order, half))
+                if order is not None:  # from sorted rows back to the tensor's rows (n stays n)
+                    rows = torch.cat([order.to(torch.int32), order.new_full((1,), n, dtype=torch.int32)])
+                    half = torch.empty_like(half).index_copy_(1, order, rows[half.long()])
             self._store[key] = half
         return half
 
