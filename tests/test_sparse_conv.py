@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from lidarnav.sparse import (
-    SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, count_macs, kernel_offsets, native, sparse_conv,
+    BatchNorm, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, conv_bn, count_macs, kernel_offsets, native,
+    sparse_conv,
 )
 
 
@@ -279,3 +280,27 @@ def test_offset_by_offset_scatter_equals_sparse_matmul(monkeypatch):
     monkeypatch.setattr("lidarnav.sparse.conv._per_offset", lambda device: True)
     for a, b in zip(run(), reference):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("make", [lambda: SubMConv3d(6, 8), lambda: SparseConv3d(6, 8, 2), lambda: SparseConv3d(6, 8, 3)])
+def test_conv_bn_fused_equals_the_layers(make):
+    """sparse.conv_bn in inference (one native pass on CPU: BatchNorm's eval affine, residual and
+    ReLU applied as rows are stored) equals the layers applied one by one."""
+    gen = torch.Generator().manual_seed(4)
+    x = random_tensor(gen, 2, 10, 0.3, 6)
+    conv, bn = make(), BatchNorm(8).eval()
+    with torch.no_grad():
+        bn.running_mean.uniform_(-1, 1)
+        bn.running_var.uniform_(0.5, 2)
+        bn.weight.uniform_(0.5, 2)
+        bn.bias.uniform_(-1, 1)
+        y = bn(conv(x))
+        residual = torch.randn(y.feats.shape, generator=gen)
+        fused = conv_bn(x, conv, bn, relu=True, residual=y.replace(residual))
+        torch.testing.assert_close(fused.feats, torch.relu(y.feats + residual), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(conv_bn(x, conv, bn).feats, y.feats, atol=1e-5, rtol=1e-5)
+        assert torch.equal(fused.coords, y.coords) and fused.stride == y.stride
+    # with autograd on, the layers run one by one and the gradients flow
+    out = conv_bn(x, conv, bn, relu=True)
+    out.feats.sum().backward()
+    assert conv.weight.grad is not None and x.feats.grad is not None

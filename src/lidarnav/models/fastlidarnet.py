@@ -19,11 +19,11 @@ class ConvBNReLU(nn.Module):
         super().__init__()
         self.conv = conv
         self.bn = sparse.BatchNorm(channels)
-        self.relu = sparse.ReLU(inplace=True) if relu else None
+        self.relu = relu
 
-    def forward(self, x: sparse.SparseTensor) -> sparse.SparseTensor:
-        x = self.bn(self.conv(x))
-        return self.relu(x) if self.relu is not None else x
+    def forward(self, x: sparse.SparseTensor, residual: sparse.SparseTensor | None = None) -> sparse.SparseTensor:
+        """bn(conv(x)) (+ residual), then ReLU if the layer has one; fused in inference (sparse.conv_bn)."""
+        return sparse.conv_bn(x, self.conv, self.bn, relu=self.relu, residual=residual)
 
 
 class ResidualBlock(nn.Module):
@@ -32,11 +32,10 @@ class ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
         self.first = ConvBNReLU(sparse.SubMConv3d(channels, channels, 3), channels)
-        self.second = ConvBNReLU(sparse.SubMConv3d(channels, channels, 3), channels, relu=False)
+        self.second = ConvBNReLU(sparse.SubMConv3d(channels, channels, 3), channels)
 
     def forward(self, x: sparse.SparseTensor) -> sparse.SparseTensor:
-        y = self.second(self.first(x))
-        return y.replace(torch.relu(y.feats + x.feats))
+        return self.second(self.first(x), residual=x)
 
 
 class FastLiDARNetBackbone(nn.Module):

@@ -10,12 +10,12 @@ from . import native
 from .conv import SparseConv3d, SparseInverseConv3d, SubMConv3d, count_macs, set_deterministic, sparse_conv
 from .coords import voxelize
 from .kmap import KernelMap, kernel_offsets
-from .nn import BatchNorm, GlobalAvgPool, GlobalMaxPool, ReLU, global_avg_pool, global_max_pool
+from .nn import BatchNorm, GlobalAvgPool, GlobalMaxPool, ReLU, conv_bn, global_avg_pool, global_max_pool
 from .tensor import MapCache, SparseTensor, sparse_collate
 
 __all__ = [
     "SparseTensor", "sparse_collate", "MapCache", "voxelize", "KernelMap", "kernel_offsets",
     "SubMConv3d", "SparseConv3d", "SparseInverseConv3d", "sparse_conv", "count_macs",
-    "set_deterministic", "BatchNorm", "ReLU", "GlobalAvgPool", "GlobalMaxPool",
+    "set_deterministic", "BatchNorm", "ReLU", "conv_bn", "GlobalAvgPool", "GlobalMaxPool",
     "global_avg_pool", "global_max_pool",
 ]

@@ -13,6 +13,8 @@
 #include <utility>
 #include <vector>
 
+#include <omp.h>
+
 namespace {
 
 constexpr int kDigitBits = 11;
@@ -21,20 +23,39 @@ constexpr int kDigits = 1 << kDigitBits;
 constexpr int64_t kMaxRun = 32;
 
 // Stable LSD radix sort of (value, index) pairs on the low `bits` bits of the values; the result
-// ends in the first pair of buffers.
+// ends in the first pair of buffers. Each pass splits the pairs into `threads` contiguous parts:
+// every part counts its digits, and scatters to the places its counts give it behind the
+// earlier parts', so the result is the one stable order at any thread count.
 template <typename U>
-void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bits) {
-  std::vector<int64_t> count(kDigits);
+void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bits, int threads) {
+  threads = n < 16384 ? 1 : std::max(1, threads);
+  std::vector<int64_t> count(static_cast<size_t>(threads) * kDigits);
   bool in_first = true;
   for (int shift = 0; shift < bits; shift += kDigitBits) {
-    std::fill(count.begin(), count.end(), 0);
-    for (int64_t i = 0; i < n; ++i) ++count[(val[i] >> shift) & (kDigits - 1)];
-    int64_t sum = 0;
-    for (auto& c : count) { const int64_t k = c; c = sum; sum += k; }
-    for (int64_t i = 0; i < n; ++i) {
-      const int64_t p = count[(val[i] >> shift) & (kDigits - 1)]++;
-      val2[p] = val[i];
-      idx2[p] = idx[i];
+#pragma omp parallel num_threads(threads)
+    {
+      const int t = omp_get_thread_num();
+      const int64_t lo = n * t / threads, hi = n * (t + 1) / threads;
+      int64_t* mine = count.data() + static_cast<size_t>(t) * kDigits;
+      std::fill(mine, mine + kDigits, 0);
+      for (int64_t i = lo; i < hi; ++i) ++mine[(val[i] >> shift) & (kDigits - 1)];
+#pragma omp barrier
+#pragma omp single
+      {
+        int64_t sum = 0;
+        for (int d = 0; d < kDigits; ++d)
+          for (int u = 0; u < threads; ++u) {
+            int64_t& c = count[static_cast<size_t>(u) * kDigits + d];
+            const int64_t k = c;
+            c = sum;
+            sum += k;
+          }
+      }
+      for (int64_t i = lo; i < hi; ++i) {
+        const int64_t p = mine[(val[i] >> shift) & (kDigits - 1)]++;
+        val2[p] = val[i];
+        idx2[p] = idx[i];
+      }
     }
     std::swap(val, val2);
     std::swap(idx, idx2);
@@ -50,7 +71,8 @@ void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bit
 // order[i] is the i-th row, and first[u] the place in `order` where unique key u starts, u < the
 // returned count (first has a last entry n). n < 2^31.
 template <typename K>
-int64_t sorted_runs(const K* keys, int64_t n, std::vector<int32_t>& order, std::vector<int64_t>& first) {
+int64_t sorted_runs(const K* keys, int64_t n, std::vector<int32_t>& order, std::vector<int64_t>& first,
+                    int threads) {
   order.resize(n);
   first.clear();
   if (n == 0) {
@@ -69,7 +91,8 @@ int64_t sorted_runs(const K* keys, int64_t n, std::vector<int32_t>& order, std::
       val[i] = static_cast<U>(static_cast<uint64_t>(keys[i]) - lo);
       order[i] = static_cast<int32_t>(i);
     }
-    radix_sort(val.data(), order.data(), val2.data(), idx2.data(), n, bits);
+    radix_sort(val.data(), order.data(), val2.data(), idx2.data(), n, bits, threads);
+    first.reserve(n + 1);
     for (int64_t i = 0; i < n; ++i)
       if (i == 0 || val[i] != val[i - 1]) first.push_back(i);
   };
@@ -82,10 +105,10 @@ int64_t sorted_runs(const K* keys, int64_t n, std::vector<int32_t>& order, std::
 // Sorted unique keys and the row of every key among them: torch.unique(sorted=True,
 // return_inverse=True). Returns the number of unique keys.
 template <typename K>
-int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse) {
+int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int threads) {
   std::vector<int32_t> order;
   std::vector<int64_t> first;
-  const int64_t m = sorted_runs(keys, n, order, first);
+  const int64_t m = sorted_runs(keys, n, order, first, threads);
   for (int64_t u = 0; u < m; ++u) {
     uniq[u] = keys[order[first[u]]];
     for (int64_t i = first[u]; i < first[u + 1]; ++i) inverse[order[i]] = u;
@@ -191,6 +214,28 @@ typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));
 // on the FMA ports).
 inline v8 splat(float v) { return v8{v, v, v, v, v, v, v, v}; }
 
+// What a conv's output goes through before it is stored (each part optional): times scale plus
+// shift per output channel (an eval-mode BatchNorm), plus a residual row, then ReLU.
+struct Epilogue {
+  const float* scale;
+  const float* shift;
+  const float* residual;  // [n_out, cout]
+  bool relu;
+
+  v8 apply(v8 v, int64_t s, int64_t cout, int64_t o) const {
+    if (scale) v = v * *reinterpret_cast<const v8u*>(scale + o) + *reinterpret_cast<const v8u*>(shift + o);
+    if (residual) v += *reinterpret_cast<const v8u*>(residual + s * cout + o);
+    if (relu) v = v > v8{} ? v : v8{};
+    return v;
+  }
+  float apply(float v, int64_t s, int64_t cout, int64_t o) const {
+    if (scale) v = v * scale[o] + shift[o];
+    if (residual) v += residual[s * cout + o];
+    if (relu) v = v > 0.0f ? v : 0.0f;
+    return v;
+  }
+};
+
 // out[s, :] = sum over the pairs (k, r) of output s of x[r, :] @ w[k], the pairs of s being
 // (lists[2 e], lists[2 e + 1]) for ptr[s] <= e < ptr[s + 1] (ln_row_ptr). Every output
 // row is one thread's and summed in a fixed order, so the bits do not depend on the thread count.
@@ -198,7 +243,7 @@ inline v8 splat(float v) { return v8{v, v, v, v, v, v, v, v}; }
 // channels so that P * NB independent FMA chains hide the FMA latency.
 template <int NB>
 void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
-               const float* w, int64_t cout, int64_t c0, float* out, int threads) {
+               const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
   constexpr int P = NB == 1 ? 8 : NB == 2 ? 4 : NB <= 4 ? 2 : 1;
 #pragma omp parallel for num_threads(threads) schedule(static, 256)
   for (int64_t s = 0; s < n_out; ++s) {
@@ -234,7 +279,7 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
       v8 sum = acc[0][b];
 #pragma GCC unroll 8
       for (int p = 1; p < P; ++p) sum += acc[p][b];
-      *reinterpret_cast<v8u*>(dst + 8 * b) = sum;
+      *reinterpret_cast<v8u*>(dst + 8 * b) = ep.apply(sum, s, cout, c0 + 8 * b);
     }
   }
 }
@@ -246,7 +291,7 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
 constexpr int kBlock = 32;
 template <int NB>
 void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
-                  int64_t kv, const float* w, int64_t cout, int64_t c0, float* out, int threads) {
+                  int64_t kv, const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
   constexpr int P = NB == 1 ? 8 : NB == 2 ? 4 : NB <= 4 ? 2 : 1;
   const int64_t blocks = (n_out + kBlock - 1) / kBlock;
 #pragma omp parallel for num_threads(threads) schedule(static, 8)
@@ -298,23 +343,25 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
     }
     for (int64_t i = 0; i < rows; ++i)
 #pragma GCC unroll 8
-      for (int b = 0; b < NB; ++b) *reinterpret_cast<v8u*>(out + (s0 + i) * cout + c0 + 8 * b) = sum[i][b];
+      for (int b = 0; b < NB; ++b)
+        *reinterpret_cast<v8u*>(out + (s0 + i) * cout + c0 + 8 * b) = ep.apply(sum[i][b], s0 + i, cout, c0 + 8 * b);
   }
 }
 
 // One tile of NB * 8 output channels, by rows or by blocks (when w's tile outgrows L1).
 template <int NB>
 void conv_tile(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out, int64_t kv,
-               const float* w, int64_t cout, int64_t c0, float* out, int threads) {
+               const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
   if (kv * cin * NB * 8 * static_cast<int64_t>(sizeof(float)) > (32 << 10))
-    conv_blocked<NB>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, threads);
+    conv_blocked<NB>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, threads);
   else
-    conv_rows<NB>(x, cin, ptr, lists, n_out, w, cout, c0, out, threads);
+    conv_rows<NB>(x, cin, ptr, lists, n_out, w, cout, c0, out, ep, threads);
 }
 
 // Output channels not in whole blocks of 8.
 void conv_rows_any(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
-                   const float* w, int64_t cout, int64_t c0, int64_t width, float* out, int threads) {
+                   const float* w, int64_t cout, int64_t c0, int64_t width, float* out, const Epilogue& ep,
+                   int threads) {
 #pragma omp parallel for num_threads(threads) schedule(static, 256)
   for (int64_t s = 0; s < n_out; ++s) {
     float* dst = out + s * cout + c0;
@@ -327,6 +374,7 @@ void conv_rows_any(const float* x, int64_t cin, const int64_t* ptr, const int32_
         for (int64_t o = 0; o < width; ++o) dst[o] += xr[c] * wc[o];
       }
     }
+    for (int64_t o = 0; o < width; ++o) dst[o] = ep.apply(dst[o], s, cout, c0 + o);
   }
 }
 
@@ -382,11 +430,11 @@ void weight_grad_tile(const float* x, int64_t cin, const float* grad, int64_t co
 
 extern "C" {
 
-int64_t ln_unique_inverse_i32(const int32_t* keys, int64_t n, int32_t* uniq, int64_t* inverse) {
-  return unique_inverse(keys, n, uniq, inverse);
+int64_t ln_unique_inverse_i32(const int32_t* keys, int64_t n, int32_t* uniq, int64_t* inverse, int64_t threads) {
+  return unique_inverse(keys, n, uniq, inverse, static_cast<int>(threads));
 }
-int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int64_t* inverse) {
-  return unique_inverse(keys, n, uniq, inverse);
+int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int64_t* inverse, int64_t threads) {
+  return unique_inverse(keys, n, uniq, inverse, static_cast<int>(threads));
 }
 
 int64_t ln_neighbour_rows_i32(const int32_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
@@ -474,24 +522,27 @@ void ln_row_pairs(const int32_t* table, int64_t ts, int64_t tk, int64_t n_out, i
   }
 }
 
-// A sparse convolution over the CSR pairs of ln_row_ptr / ln_row_pairs: x [n_in, cin], w [kv, cin, cout], out [n_out, cout].
+// A sparse convolution over the CSR pairs of ln_row_ptr / ln_row_pairs, through the Epilogue
+// (null scale / residual and relu = 0 for none): x [n_in, cin], w [kv, cin, cout], out [n_out, cout].
 void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
-                  int64_t kv, const float* w, int64_t cout, float* out, int64_t threads) {
+                  int64_t kv, const float* w, int64_t cout, float* out, const float* scale, const float* shift,
+                  const float* residual, int64_t relu, int64_t threads) {
   const int t = static_cast<int>(std::max<int64_t>(1, threads));
+  const Epilogue ep{scale, shift, residual, relu != 0};
   int64_t c0 = 0;
-  for (; c0 + 64 <= cout; c0 += 64) conv_tile<8>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t);
+  for (; c0 + 64 <= cout; c0 += 64) conv_tile<8>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t);
   switch ((cout - c0) / 8) {  // what is left in whole blocks of 8, then the remainder
-    case 1: conv_tile<1>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 2: conv_tile<2>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 3: conv_tile<3>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 4: conv_tile<4>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 5: conv_tile<5>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 6: conv_tile<6>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
-    case 7: conv_tile<7>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, t); break;
+    case 1: conv_tile<1>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 2: conv_tile<2>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 3: conv_tile<3>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 4: conv_tile<4>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 5: conv_tile<5>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 6: conv_tile<6>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
+    case 7: conv_tile<7>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
     default: break;
   }
   c0 += (cout - c0) / 8 * 8;
-  if (c0 < cout) conv_rows_any(x, cin, ptr, lists, n_out, w, cout, c0, cout - c0, out, t);
+  if (c0 < cout) conv_rows_any(x, cin, ptr, lists, n_out, w, cout, c0, cout - c0, out, ep, t);
 }
 
 // Voxels of points [n, c] (x, y, z first) at `voxel_size`: coords [m, 3] = unique floor(xyz / size)
@@ -499,18 +550,25 @@ void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t
 // as a serial index_add would), inverse [n] the voxel of every point; the outputs have room for
 // m = n. Returns m, or -1 if a voxel coordinate reaches 2^30 (int32 keys and coords stay exact).
 int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size, int32_t* coords, float* feats,
-                    int64_t* inverse) {
+                    int64_t* inverse, int64_t threads) {
+  const int t = static_cast<int>(std::max<int64_t>(1, threads));
   std::vector<int32_t> grid(3 * n);
-  int64_t lo[3] = {0, 0, 0}, hi[3] = {0, 0, 0};
-  for (int64_t i = 0; i < n; ++i)
-    for (int a = 0; a < 3; ++a) {
+  int64_t lo[3], hi[3];
+  bool far = false;
+  for (int a = 0; a < 3; ++a) {  // axis by axis, branch-free
+    int32_t amin = std::numeric_limits<int32_t>::max(), amax = std::numeric_limits<int32_t>::min();
+    for (int64_t i = 0; i < n; ++i) {
       const float g = std::floor(points[i * c + a] / voxel_size);
-      if (!(std::fabs(g) < 1073741824.0f)) return -1;
-      const int64_t v = static_cast<int64_t>(g);
-      grid[3 * i + a] = static_cast<int32_t>(v);
-      lo[a] = i == 0 ? v : std::min(lo[a], v);
-      hi[a] = i == 0 ? v : std::max(hi[a], v);
+      far |= !(std::fabs(g) < 1073741824.0f);
+      const int32_t v = static_cast<int32_t>(g);
+      grid[3 * i + a] = v;
+      amin = std::min(amin, v);
+      amax = std::max(amax, v);
     }
+    lo[a] = amin;
+    hi[a] = amax;
+  }
+  if (far) return -1;
   // exact mixed-radix keys over the bounding box, lexicographic in (x, y, z)
   const int64_t ry = hi[1] - lo[1] + 1, rz = hi[2] - lo[2] + 1;
   std::vector<int64_t> keys(n);
@@ -518,19 +576,22 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
     keys[i] = ((grid[3 * i] - lo[0]) * ry + grid[3 * i + 1] - lo[1]) * rz + grid[3 * i + 2] - lo[2];
   std::vector<int32_t> order;
   std::vector<int64_t> first;
-  const int64_t m = sorted_runs(keys.data(), n, order, first);
-  for (int64_t u = 0; u < m; ++u)
-    for (int64_t e = first[u]; e < first[u + 1]; ++e) inverse[order[e]] = u;
-  // in point order (sequential reads; each voxel's sum in point order, as a serial index_add)
-  std::fill(feats, feats + m * c, 0.0f);
-  for (int64_t i = 0; i < n; ++i) {
-    const int64_t u = inverse[i];
-    for (int a = 0; a < 3; ++a) coords[3 * u + a] = grid[3 * i + a];
-    for (int64_t a = 0; a < c; ++a) feats[u * c + a] += points[i * c + a];
-  }
+  const int64_t m = sorted_runs(keys.data(), n, order, first, t);
+  // voxel by voxel: its points come in point order (the sort is stable), so each mean sums in
+  // point order, as a serial index_add does
+#pragma omp parallel for num_threads(t) schedule(static, 1024)
   for (int64_t u = 0; u < m; ++u) {
+    const int64_t i0 = order[first[u]];
+    for (int a = 0; a < 3; ++a) coords[3 * u + a] = grid[3 * i0 + a];
+    float* f = feats + u * c;
+    std::fill(f, f + c, 0.0f);
+    for (int64_t e = first[u]; e < first[u + 1]; ++e) {
+      const int64_t i = order[e];
+      inverse[i] = u;
+      for (int64_t a = 0; a < c; ++a) f[a] += points[i * c + a];
+    }
     const float count = static_cast<float>(first[u + 1] - first[u]);
-    for (int64_t a = 0; a < c; ++a) feats[u * c + a] /= count;
+    for (int64_t a = 0; a < c; ++a) f[a] /= count;
   }
   return m;
 }
@@ -540,7 +601,7 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
 // keys (sum of (coord - lo[d]) * place[d], the coarse CoordPacker's), inverse [n] the coarse row
 // of every site; outputs have room for m = n. Returns m.
 int64_t ln_coarsen(const int32_t* coords, int64_t n, int64_t factor, const int64_t* lo, const int64_t* place,
-                   int32_t* coarse, int64_t* keys_out, int64_t* inverse) {
+                   int32_t* coarse, int64_t* keys_out, int64_t* inverse, int64_t threads) {
   auto floor_div = [factor](int64_t v) { return v >= 0 ? v / factor : -((-v + factor - 1) / factor); };
   std::vector<int64_t> keys(n);
   for (int64_t i = 0; i < n; ++i) {
@@ -550,7 +611,7 @@ int64_t ln_coarsen(const int32_t* coords, int64_t n, int64_t factor, const int64
   }
   std::vector<int32_t> order;
   std::vector<int64_t> first;
-  const int64_t m = sorted_runs(keys.data(), n, order, first);
+  const int64_t m = sorted_runs(keys.data(), n, order, first, static_cast<int>(threads));
   for (int64_t u = 0; u < m; ++u) {
     const int64_t i0 = order[first[u]];
     keys_out[u] = keys[i0];

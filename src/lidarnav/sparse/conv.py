@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import threading
 from contextlib import contextmanager
+from typing import Callable
 
 import torch
 from torch import nn
@@ -254,6 +255,15 @@ class _SparseConvNd(nn.Module):
         out = sparse_conv(x.feats, self.weight, kmap)
         return out + self.bias if self.bias is not None else out
 
+    def target(self, x: SparseTensor) -> tuple[KernelMap, Callable[[torch.Tensor], SparseTensor]]:
+        """The kernel map of this conv on `x` and what makes the output tensor of its features."""
+        raise NotImplementedError
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        self._check(x)
+        kmap, output = self.target(x)
+        return output(self._apply_map(x, kmap))
+
     def extra_repr(self) -> str:
         return f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, bias={self.bias is not None}"
 
@@ -267,10 +277,8 @@ class SubMConv3d(_SparseConvNd):
         super().__init__(in_channels, out_channels, kernel_size, bias)
         self.dilation = dilation
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check(x)
-        kmap = x.maps.submanifold(x.stride, self.kernel_size, self.dilation)
-        return x.replace(self._apply_map(x, kmap))
+    def target(self, x: SparseTensor):
+        return x.maps.submanifold(x.stride, self.kernel_size, self.dilation), x.replace
 
 
 class SparseConv3d(_SparseConvNd):
@@ -282,10 +290,9 @@ class SparseConv3d(_SparseConvNd):
         super().__init__(in_channels, out_channels, kernel_size, bias)
         self.stride = stride
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check(x)
+    def target(self, x: SparseTensor):
         coarse, kmap = x.maps.downsample(x.stride, self.kernel_size, self.stride)
-        return SparseTensor._derived(self._apply_map(x, kmap), coarse, x.stride * self.stride, x.batch_size, x.maps)
+        return kmap, lambda feats: SparseTensor._derived(feats, coarse, x.stride * self.stride, x.batch_size, x.maps)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", stride={self.stride}"
@@ -298,12 +305,11 @@ class SparseInverseConv3d(_SparseConvNd):
         super().__init__(in_channels, out_channels, kernel_size, bias)
         self.stride = stride
 
-    def forward(self, x: SparseTensor) -> SparseTensor:
-        self._check(x)
+    def target(self, x: SparseTensor):
         if x.stride % self.stride:
             raise ValueError(f"tensor stride {x.stride} is not a multiple of {self.stride}")
         fine, kmap = x.maps.upsample(x.stride, self.kernel_size, self.stride)
-        return SparseTensor._derived(self._apply_map(x, kmap), fine, x.stride // self.stride, x.batch_size, x.maps)
+        return kmap, lambda feats: SparseTensor._derived(feats, fine, x.stride // self.stride, x.batch_size, x.maps)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", stride={self.stride}"

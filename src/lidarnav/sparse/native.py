@@ -91,10 +91,10 @@ def _library() -> ctypes.CDLL | None:
         return None
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     for name, args, res in [
-        ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr], i64),
-        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr], i64),
-        ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr], i64),
-        ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr], i64),
+        ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, i64], i64),
+        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, i64], i64),
+        ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
+        ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
         ("ln_neighbour_rows_i64", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
         ("ln_rows_table", [ptr, ptr, i64, i64, i64, ptr], None),
@@ -102,7 +102,7 @@ def _library() -> ctypes.CDLL | None:
         ("ln_compact_half", [ptr, i64, i64, ptr, ptr], None),
         ("ln_row_ptr", [ptr, i64, i64, i64, i64, i64, ptr, i64], None),
         ("ln_row_pairs", [ptr, i64, i64, i64, i64, i64, ptr, ptr, i64], None),
-        ("ln_list_conv", [ptr, i64, ptr, ptr, i64, i64, ptr, i64, ptr, i64], None),
+        ("ln_list_conv", [ptr, i64, ptr, ptr, i64, i64, ptr, i64, ptr, ptr, ptr, ptr, i64, i64], None),
         ("ln_transpose_table", [ptr, i64, i64, i64, i64, i64, ptr], None),
         ("ln_offset_pairs", [ptr, ptr, i64, i64, ptr, ptr], None),
         ("ln_mirror_rows", [ptr, ptr, i64, i64, ptr], None),
@@ -157,7 +157,8 @@ def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     n = keys.numel()
     uniq = torch.empty_like(keys)
     inverse = torch.empty(n, dtype=torch.int64)
-    m = getattr(_library(), f"ln_unique_inverse_{_SUFFIX[keys.dtype]}")(_p(keys), n, _p(uniq), _p(inverse))
+    m = getattr(_library(), f"ln_unique_inverse_{_SUFFIX[keys.dtype]}")(_p(keys), n, _p(uniq), _p(inverse),
+                                                                         torch.get_num_threads())
     return uniq[:m].clone(), inverse
 
 
@@ -170,7 +171,8 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     coords = torch.empty(n, 3, dtype=torch.int32)
     feats = torch.empty(n, c, dtype=torch.float32)
     inverse = torch.empty(n, dtype=torch.int64)
-    m = _library().ln_voxelize(_p(points), n, c, voxel_size, _p(coords), _p(feats), _p(inverse))
+    m = _library().ln_voxelize(_p(points), n, c, voxel_size, _p(coords), _p(feats), _p(inverse),
+                               torch.get_num_threads())
     if m < 0:
         raise ValueError("points too far from the origin for int32 voxel coordinates")
     return coords[:m].clone(), feats[:m].clone(), inverse
@@ -186,7 +188,8 @@ def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]) 
     keys = torch.empty(n, dtype=torch.int64)
     inverse = torch.empty(n, dtype=torch.int64)
     lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
-    m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse))
+    m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse),
+                              torch.get_num_threads())
     return coarse[:m].clone(), keys[:m].clone(), inverse
 
 
@@ -256,14 +259,18 @@ def row_lists(table: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tenso
     return ptr, pairs
 
 
-def list_conv(x: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor], weight: torch.Tensor) -> torch.Tensor:
-    """Native only: out[s] = sum over the pairs (k, r) of row s (row_lists) of x[r] @ weight[k], float32."""
+def list_conv(x: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor], weight: torch.Tensor,
+              scale: torch.Tensor | None = None, shift: torch.Tensor | None = None,
+              residual: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
+    """Native only: out[s] = sum over the pairs (k, r) of row s (row_lists) of x[r] @ weight[k],
+    float32; then, fused, out * scale + shift per channel, + residual, and ReLU, each if given."""
     x, weight = x.contiguous(), weight.contiguous()
     ptr, pairs = lists
     n_out, cout = ptr.numel() - 1, weight.shape[2]
     out = torch.empty(n_out, cout, dtype=torch.float32)
-    _library().ln_list_conv(_p(x), x.shape[1], _p(ptr), _p(pairs), n_out, weight.shape[0], _p(weight), cout,
-                            _p(out), torch.get_num_threads())
+    extras = [None if t is None else t.detach().to(torch.float32).contiguous() for t in (scale, shift, residual)]
+    _library().ln_list_conv(_p(x), x.shape[1], _p(ptr), _p(pairs), n_out, weight.shape[0], _p(weight), cout, _p(out),
+                            *[None if t is None else _p(t) for t in extras], int(relu), torch.get_num_threads())
     return out
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from . import native
+from .conv import _SparseConvNd, _record
 from .tensor import SparseTensor
 
 
@@ -18,15 +20,44 @@ class BatchNorm(nn.BatchNorm1d):
     def forward(self, x: SparseTensor) -> SparseTensor:
         if len(x) == 0:
             return x
-        if self.training or not self.track_running_stats or self.running_mean is None:
+        affine = self.scale_shift()
+        if affine is None:
             return x.replace(super().forward(x.feats))
+        scale, shift = affine
+        return x.replace(torch.addcmul(shift, x.feats, scale))
+
+    def scale_shift(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(scale, shift) of the eval-mode map x * scale + shift, or None while it normalises by
+        batch statistics (training, or no running statistics)."""
+        if self.training or not self.track_running_stats or self.running_mean is None:
+            return None
         scale = torch.rsqrt(self.running_var + self.eps)
         if self.weight is not None:
             scale = scale * self.weight
         shift = -self.running_mean * scale
         if self.bias is not None:
             shift = shift + self.bias
-        return x.replace(torch.addcmul(shift, x.feats, scale))
+        return scale, shift
+
+
+def conv_bn(x: SparseTensor, conv: _SparseConvNd, bn: BatchNorm, relu: bool = False,
+            residual: SparseTensor | None = None) -> SparseTensor:
+    """bn(conv(x)), plus `residual`'s features, then ReLU if `relu`: in inference on CPU one native
+    pass, the BatchNorm's eval-mode affine map, the residual and the ReLU applied to each output
+    row as it is stored; otherwise the layers one by one (training, CUDA, float64)."""
+    affine = bn.scale_shift()
+    if (affine is not None and isinstance(conv, _SparseConvNd) and conv.bias is None and not torch.is_grad_enabled()
+            and len(x) and native.convolves(x.feats, conv.weight)):
+        conv._check(x)
+        kmap, output = conv.target(x)
+        _record(kmap, conv.in_channels, conv.out_channels)
+        scale, shift = affine
+        feats = native.list_conv(x.feats, kmap.row_lists(), conv.weight, scale, shift,
+                                 None if residual is None else residual.feats, relu)
+        return output(feats)
+    y = bn(conv(x))
+    feats = y.feats if residual is None else y.feats + residual.feats
+    return y.replace(torch.relu(feats) if relu else feats)
 
 
 class ReLU(nn.ReLU):
