@@ -260,7 +260,7 @@ def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
     if native.available(table):
         return native.transpose_table(table, n_in)
     n_out, kv = table.shape
-    out = torch.full((n_in + 1) * kv, n_out, dtype=torch.int32, device=table.device)
+    out = torch.full(((n_in + 1) * kv,), n_out, dtype=torch.int32, device=table.device)
     slots = table.long().clamp_(max=n_in) * kv + torch.arange(kv, device=table.device)
     rows = torch.arange(n_out, dtype=torch.int32, device=table.device)[:, None].expand(n_out, kv)
     mask = table < n_in
