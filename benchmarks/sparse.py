@@ -55,8 +55,11 @@ def to_input(points: torch.Tensor) -> sparse.SparseTensor:
 
 
 def ready(kmap: sparse.KernelMap) -> sparse.KernelMap:
-    """A kernel map with its execution plan and forward scatter matrix built (what a conv would
-    otherwise build on first use): all the index work of a forward pass."""
+    """A kernel map with what a forward conv would otherwise build on first use: the native row
+    lists on CPU, else the execution plan and forward scatter matrix (torch ops)."""
+    if sparse.native.available(torch.zeros(0)):
+        kmap.row_lists()
+        return kmap
     plan = kmap.plan()
     if plan is not None:
         plan.scatter(False, torch.float32)
@@ -209,8 +212,12 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpu_threads": torch.get_num_threads(), "cores": os.cpu_count(),
                     "torch": torch.__version__, "python": platform.python_version()},
         "voxel_size_m": VOXEL_SIZE, "min_range_m": MIN_RANGE,
+        "native": sparse.native.available(torch.zeros(0)),
         "dense_scan": engine_figures(dense, args.repeats),
     }
+    if report["native"]:  # the torch-op path (CUDA's, and the CPU fallback) as a peer in the same run
+        with sparse.native.torch_ops_only():
+            report["dense_scan_torch_ops"] = engine_figures(dense, args.repeats)
     levels, convs = per_layer(FastLiDARNetBackbone(in_channels=4).eval(), dense, args.repeats)
     report["dense_scan"]["levels"] = levels
     report["dense_scan"]["layers"] = convs
@@ -228,9 +235,13 @@ def main(argv: list[str] | None = None) -> int:
     d = report["dense_scan"]
     print(f"kitti_dense_scan/000000.bin: {d['points']} points -> {d['voxels']} voxels, {d['gmacs']:.3f} GMAC")
     print("  levels (voxels): " + ", ".join(str(l["voxels"]) for l in levels))
+    peer = report.get("dense_scan_torch_ops")
+    print("  " + ("native CPU path" if report["native"] else "torch ops") + (" | torch ops alone" if peer else ""))
     for key in ("voxelize", "kernel_maps", "convs_warm_maps", "forward", "forward_backward"):
-        print(f"  {key:<18} median {d[key]['median_ms']:7.1f} ms   min {d[key]['min_ms']:7.1f} ms")
-    print(f"  kernel maps are {100 * d['kernel_map_share_of_forward']:.0f}% of the forward")
+        print(f"  {key:<18} median {d[key]['median_ms']:7.1f} ms   min {d[key]['min_ms']:7.1f} ms"
+              + (f"   | median {peer[key]['median_ms']:7.1f} ms" if peer else ""))
+    print(f"  kernel maps are {100 * d['kernel_map_share_of_forward']:.0f}% of the forward"
+          + (f" | {100 * peer['kernel_map_share_of_forward']:.0f}%" if peer else ""))
     for c in convs:
         print(f"    {c['layer']:<14} {c['sites_in']:>6} -> {c['sites_out']:>6} sites  {c['macs'] / 1e6:7.1f} MMAC  {c['ms']:6.2f} ms")
     if spconv:

@@ -28,7 +28,7 @@ constexpr int64_t kMaxRun = 32;
 // earlier parts', so the result is the one stable order at any thread count.
 template <typename U>
 void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bits, int threads) {
-  threads = n < 16384 ? 1 : std::max(1, threads);
+  threads = n < 65536 ? 1 : std::max(1, threads);
   std::vector<int64_t> count(static_cast<size_t>(threads) * kDigits);
   bool in_first = true;
   for (int shift = 0; shift < bits; shift += kDigitBits) {
@@ -116,6 +116,22 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
   return m;
 }
 
+// The hits of one run of L consecutive deltas from walk position pr (see neighbour_rows), appended
+// branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count.
+template <int L>
+inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q, int32_t j0, int32_t* dst, int64_t e) {
+#pragma GCC unroll 8
+  for (int m = 0; m < L; ++m) {
+    int64_t hit = n;
+#pragma GCC unroll 8
+    for (int t = 0; t <= m; ++t) hit = keys[pr + t] == q + m ? pr + t : hit;
+    dst[2 * e] = j0 + m;
+    dst[2 * e + 1] = static_cast<int32_t>(hit);
+    e += hit < n;
+  }
+  return e;
+}
+
 // The pairs of a submanifold conv over sorted unique keys, row by row in CSR form: site i reads
 // row r at offset j when keys[r] = keys[i] + deltas[j] (deltas in kernel order, so ascending);
 // ptr [n + 1], then its (j, r) pairs at pairs[2 ptr[i] ...], in offset order. Returns the pairs.
@@ -167,12 +183,18 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
         pr += keys[pr] < q;
         while (keys[pr] < q) ++pr;
         p[r] = pr;
-        for (int64_t m = 0; m < run_len[r]; ++m) {
-          int64_t hit = n;
-          for (int64_t t2 = 0; t2 <= m; ++t2) hit = keys[pr + t2] == q + m ? pr + t2 : hit;
-          dst[2 * e] = static_cast<int32_t>(run_first[r] + m);
-          dst[2 * e + 1] = static_cast<int32_t>(hit);
-          e += hit < n;
+        const int32_t j0 = static_cast<int32_t>(run_first[r]);
+        switch (run_len[r]) {  // the common lengths unrolled
+          case 1: e = append_run<1>(keys, n, pr, q, j0, dst, e); break;
+          case 3: e = append_run<3>(keys, n, pr, q, j0, dst, e); break;
+          default:
+            for (int64_t m = 0; m < run_len[r]; ++m) {
+              int64_t hit = n;
+              for (int64_t t2 = 0; t2 <= m; ++t2) hit = keys[pr + t2] == q + m ? pr + t2 : hit;
+              dst[2 * e] = j0 + static_cast<int32_t>(m);
+              dst[2 * e + 1] = static_cast<int32_t>(hit);
+              e += hit < n;
+            }
         }
       }
       ptr[i + 1] = e - start;
@@ -599,15 +621,27 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
 // The stride-`factor` grid over sites coords [n, 4] (batch, x, y, z): coarse [m, 4] the unique
 // (b, floor(x / f), floor(y / f), floor(z / f)) in lexicographic order, keys [m] their packed
 // keys (sum of (coord - lo[d]) * place[d], the coarse CoordPacker's), inverse [n] the coarse row
-// of every site; outputs have room for m = n. Returns m.
+// of every site, codes [n] its place in its block (coords.block_codes); outputs have room for
+// m = n. Returns m.
 int64_t ln_coarsen(const int32_t* coords, int64_t n, int64_t factor, const int64_t* lo, const int64_t* place,
-                   int32_t* coarse, int64_t* keys_out, int64_t* inverse, int64_t threads) {
-  auto floor_div = [factor](int64_t v) { return v >= 0 ? v / factor : -((-v + factor - 1) / factor); };
+                   int32_t* coarse, int64_t* keys_out, int64_t* inverse, int32_t* codes, int64_t threads) {
+  // a power-of-two factor (every stride here) divides by an arithmetic shift: floor division, with
+  // no idiv per coordinate
+  const int shift = (factor & (factor - 1)) == 0 ? __builtin_ctzll(static_cast<uint64_t>(factor)) : -1;
+  auto floor_div = [factor, shift](int64_t v) {
+    return shift >= 0 ? v >> shift : v >= 0 ? v / factor : -((-v + factor - 1) / factor);
+  };
   std::vector<int64_t> keys(n);
   for (int64_t i = 0; i < n; ++i) {
     int64_t key = (coords[4 * i] - lo[0]) * place[0];
-    for (int a = 1; a < 4; ++a) key += (floor_div(coords[4 * i + a]) - lo[a]) * place[a];
+    int64_t code = 0;
+    for (int a = 1; a < 4; ++a) {
+      const int64_t q = floor_div(coords[4 * i + a]);
+      key += (q - lo[a]) * place[a];
+      code = code * factor + (coords[4 * i + a] - q * factor);
+    }
     keys[i] = key;
+    codes[i] = static_cast<int32_t>(code);
   }
   std::vector<int32_t> order;
   std::vector<int64_t> first;
@@ -684,6 +718,26 @@ void ln_weight_grad(const float* x, int64_t cin, const float* grad, int64_t cout
           sum += x[static_cast<int64_t>(cols[2 * e + 1]) * cin + c] * grad[static_cast<int64_t>(cols[2 * e]) * cout + o];
         dwk[c * cout + o] = sum;
       }
+  }
+}
+
+// The row lists of a strided conv with kernel = stride from its fine sites' coarse rows and block
+// codes: coarse row u's pairs (code, fine row), in code order; ptr [m + 1], pairs [n, 2].
+void ln_child_lists(const int64_t* parent, const int32_t* codes, int64_t n, int64_t m, int64_t* ptr, int32_t* pairs) {
+  std::fill(ptr, ptr + m + 1, 0);
+  for (int64_t i = 0; i < n; ++i) ++ptr[parent[i] + 1];
+  for (int64_t u = 0; u < m; ++u) ptr[u + 1] += ptr[u];
+  std::vector<int64_t> next(ptr, ptr + m);
+  for (int64_t i = 0; i < n; ++i) {  // fine rows in order; then each row sorted by code
+    int32_t* row = pairs + 2 * ptr[parent[i]];
+    int64_t e = next[parent[i]]++ - ptr[parent[i]];
+    while (e > 0 && row[2 * (e - 1)] > codes[i]) {
+      row[2 * e] = row[2 * (e - 1)];
+      row[2 * e + 1] = row[2 * (e - 1) + 1];
+      --e;
+    }
+    row[2 * e] = codes[i];
+    row[2 * e + 1] = static_cast<int32_t>(i);
   }
 }
 

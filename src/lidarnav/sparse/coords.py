@@ -80,20 +80,30 @@ class CoordPacker:
         return offset[0] * self.place[1] + offset[1] * self.place[2] + offset[2]
 
 
+def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
+    """Where each site [N, 4] lies in its stride^3 block of the coarser grid, int32:
+    ((x mod s) s + y mod s) s + z mod s (floor remainders, also below zero). That is the site's
+    offset in a strided conv with kernel = stride and, for stride 2, its slot in kmap.child_table
+    (its child code: bit 2 x, bit 1 y, bit 0 z odd)."""
+    rem = torch.remainder(coords[:, 1:], stride)
+    return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
+
+
 def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
     """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`.
 
-    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N]): the
-    coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)).
+    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N]):
+    the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)),
+    and i lies at block_codes[i] in its block.
     """
     coarse_packer = packer.coarsened(factor)
     if native.available(coords):
-        coarse, keys, inverse = native.coarsen(coords, factor, coarse_packer.lo, coarse_packer.place)
-        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse
+        coarse, keys, inverse, codes = native.coarsen(coords, factor, coarse_packer.lo, coarse_packer.place)
+        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
     keys, inverse = native.unique_inverse(coarse_packer.pack(coarse))
-    return coarse_packer, keys, coarse_packer.unpack(keys), inverse
+    return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor)
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

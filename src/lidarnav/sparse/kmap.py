@@ -393,15 +393,6 @@ def neighbour_table(half: torch.Tensor) -> torch.Tensor:
     return torch.cat([back[:, :n].flip(0), sites[None], half])
 
 
-def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
-    """Where each site [N, 4] lies in its stride^3 block of the coarser grid, int32:
-    ((x mod s) s + y mod s) s + z mod s (floor remainders, also below zero). That is the site's
-    offset in a strided conv with kernel = stride and, for stride 2, its slot in child_table (its
-    child code: bit 2 x, bit 1 y, bit 0 z odd)."""
-    rem = torch.remainder(coords[:, 1:], stride)
-    return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
-
-
 def child_table(codes: torch.Tensor, parent: torch.Tensor, n_parent: int, slots: int = 8) -> torch.Tensor:
     """[n_parent + 1, slots] int32: the fine row in each child slot (block_codes) of each coarse
     site, n (the number of fine sites) where empty; the extra last row is empty, for the coarse
@@ -453,30 +444,31 @@ def strided_map(
     coarse_keys: torch.Tensor,
     coarse_packer: CoordPacker,
     inverse: torch.Tensor,
+    codes: torch.Tensor,
     kernel_size: int,
     stride: int,
 ) -> KernelMap:
     """Map of a strided conv: output p (a coarse site) reads input s * p + o_i.
 
     For kernel size == stride (offsets 0..s-1) every input has exactly one output, its coarse
-    site `inverse`, at its offset block_codes, so the map needs no search. Otherwise each offset
-    searches the coarse sites whose fine image s * p + o is an input.
+    site `inverse`, at its offset `codes` (block_codes), so the map needs no search. Otherwise
+    each offset searches the coarse sites whose fine image s * p + o is an input.
     """
     n = coords.shape[0]
     dev = coords.device
     volume = kernel_size**3
     offsets = kernel_offsets(kernel_size)
     if kernel_size == stride:
-        offset_id = block_codes(coords, stride)
         n_out = coarse_keys.numel()
 
         def pairs():
-            order, counts = native.bin_order(offset_id, volume)  # input rows, grouped by offset
+            order, counts = native.bin_order(codes, volume)  # input rows, grouped by offset
             counts = counts.tolist()
             return list(torch.split(order, counts)), list(torch.split(inverse[order], counts))
 
-        return KernelMap(n, n_out, volume, pairs,
-                         table=lambda: child_table(offset_id, inverse, n_out, volume)[:n_out])
+        lists = (lambda: native.child_lists(inverse, codes, n_out, volume)) if native.available(codes) else None
+        return KernelMap(n, n_out, volume, pairs, table=lambda: child_table(codes, inverse, n_out, volume)[:n_out],
+                         lists=lists)
     in_idx, out_idx = [], []
     for o in offsets:
         shifted = coords.clone()

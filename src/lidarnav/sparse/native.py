@@ -92,7 +92,8 @@ def _library() -> ctypes.CDLL | None:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     for name, args, res in [
         ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, i64], i64),
-        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, i64], i64),
+        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, i64], i64),
+        ("ln_child_lists", [ptr, ptr, i64, i64, ptr, ptr], None),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
@@ -178,19 +179,31 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     return coords[:m].clone(), feats[:m].clone(), inverse
 
 
-def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]
+            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Native only (coords.coarse_keys has the torch path): the stride-`factor` grid over sites
     [N, 4] int32: (coarse coords [M, 4] int32 in key order, their int64 keys
-    sum((coord - lo) * place), the coarse row of every site)."""
+    sum((coord - lo) * place), the coarse row of every site, its block code)."""
     coords = _contiguous(coords, torch.int32)
     n = coords.shape[0]
     coarse = torch.empty(n, 4, dtype=torch.int32)
     keys = torch.empty(n, dtype=torch.int64)
     inverse = torch.empty(n, dtype=torch.int64)
+    codes = torch.empty(n, dtype=torch.int32)
     lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
     m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse),
-                              torch.get_num_threads())
-    return coarse[:m].clone(), keys[:m].clone(), inverse
+                              _p(codes), torch.get_num_threads())
+    return coarse[:m].clone(), keys[:m].clone(), inverse, codes
+
+
+def child_lists(parent: torch.Tensor, codes: torch.Tensor, n_coarse: int, slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Native only: the row lists (row_lists) of a strided conv with kernel = stride, whose gather
+    table is kmap.child_table: coarse row u's pairs (block code, fine row), in code order."""
+    parent, codes = _contiguous(parent, torch.int64), _contiguous(codes, torch.int32)
+    ptr = torch.empty(n_coarse + 1, dtype=torch.int64)
+    pairs = torch.empty(parent.numel(), 2, dtype=torch.int32)
+    _library().ln_child_lists(_p(parent), _p(codes), parent.numel(), n_coarse, _p(ptr), _p(pairs))
+    return ptr, pairs
 
 
 def neighbour_rows(keys: torch.Tensor, deltas: list[int]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,7 +9,7 @@ import torch
 from . import native
 from .coords import CoordPacker, coarse_keys
 from .kmap import (
-    KernelMap, block_codes, child_table, half_from_parent, map_from_half, map_from_rows, neighbour_table, search_half,
+    KernelMap, child_table, half_from_parent, map_from_half, map_from_rows, neighbour_table, search_half,
     search_rows, strided_map,
 )
 
@@ -94,18 +94,18 @@ class MapCache:
             self._store[key] = table
         return table
 
-    def _coarse(self, stride: int, factor: int) -> torch.Tensor:
+    def _coarse(self, stride: int, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The coarse row of every site on the stride * factor grid, whose coords and keys this
-        stores; cached."""
+        stores, and its place in its block (coords.block_codes); cached."""
         key = ("parent", stride, factor)
-        parent = self._store.get(key)
-        if parent is None:
+        entry = self._store.get(key)
+        if entry is None:
             packer, _, _ = self._keys(stride)
-            coarse_packer, keys, coarse, parent = coarse_keys(self.coords(stride), packer, factor)
+            coarse_packer, keys, coarse, parent, codes = coarse_keys(self.coords(stride), packer, factor)
             self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
             self.set_coords(stride * factor, coarse)
-            self._store[key] = parent
-        return parent
+            entry = self._store[key] = (parent, codes)
+        return entry
 
     def _coarsens(self, stride: int) -> bool:
         """Whether the stride-2 grid has fewer sites (so a recursion over coarser grids ends)."""
@@ -117,8 +117,8 @@ class MapCache:
         key = ("children", stride)
         entry = self._store.get(key)
         if entry is None:
-            parent = self._coarse(stride, 2).to(torch.int32)
-            codes = block_codes(self.coords(stride), 2)
+            parent, codes = self._coarse(stride, 2)
+            parent = parent.to(torch.int32)
             entry = (codes, parent, child_table(codes, parent, len(self.coords(2 * stride))))
             self._store[key] = entry
         return entry
@@ -128,10 +128,10 @@ class MapCache:
         key = ("down", stride, kernel_size, factor)
         entry = self._store.get(key)
         if entry is None:
-            parent = self._coarse(stride, factor)
+            parent, codes = self._coarse(stride, factor)
             packer, keys, _ = self._keys(stride * factor)
             fine = self.coords(stride)
-            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, parent, kernel_size, factor))
+            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, parent, codes, kernel_size, factor))
             self._store[key] = entry
         return entry
 
