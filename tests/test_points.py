@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import torch
 
 from lidarnav.data.drive import Drive
 from lidarnav.data.points import filter_points, prepare_points
+from lidarnav.sparse import native
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
 
@@ -54,7 +56,21 @@ def test_raw_scans_voxel_counts_and_means():
     np.testing.assert_allclose(feats.numpy(), means, atol=1e-4)
 
 
-def test_filter_drops_near_and_non_finite_points():
+@pytest.mark.parametrize("torch_ops", [False, True], ids=["native", "torch-ops"])
+def test_filter_drops_near_and_non_finite_points(torch_ops):
+    with native.torch_ops_only() if torch_ops else contextlib.nullcontext():
+        _check_filter()
+    # both paths keep the same rows of a large cloud with points on the 3 m sphere
+    g = torch.Generator().manual_seed(0)
+    cloud = torch.randn(50000, 4, generator=g) * 4
+    cloud[::7, :3] *= 3.0 / cloud[::7, :3].norm(dim=1, keepdim=True)
+    cloud[::11, 3] = float("nan")
+    fast = filter_points(cloud)
+    with native.torch_ops_only():
+        assert torch.equal(fast, filter_points(cloud))
+
+
+def _check_filter():
     pts = np.array([[2.9, 0, 0, 1], [3.0, 0, 0, 1], [0, 2, 2.3, 1], [np.nan, 9, 0, 1], [9, 9, 9, np.inf], [-5, 0, 0, 0.5]], np.float32)
     kept = filter_points(pts)
     np.testing.assert_array_equal(kept.numpy(), pts[[1, 2, 5]])  # |(0, 2, 2.3)| = 3.05 m

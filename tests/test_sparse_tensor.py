@@ -67,3 +67,15 @@ def test_batchnorm_eval_matches_torch():
     coords[:, 1] = torch.arange(7)
     feats = torch.randn(7, 5)
     torch.testing.assert_close(bn(SparseTensor(feats, coords)).feats, torch.nn.BatchNorm1d.forward(bn, feats))
+
+
+def test_batchnorm_eval_affine_follows_its_statistics():
+    bn = BatchNorm(3).eval()
+    x = SparseTensor(torch.randn(5, 3), torch.tensor([[0, i, 0, 0] for i in range(5)], dtype=torch.int32))
+    with torch.no_grad():
+        first = bn(x).feats.clone()
+        bn.running_mean.add_(1.0)  # an in-place change must not reuse the cached affine map
+        torch.testing.assert_close(bn(x).feats, first - 1.0 / (1.0 + bn.eps) ** 0.5)
+    out = bn(x).feats  # with autograd on, the parameters get gradients
+    out.sum().backward()
+    assert bn.weight.grad is not None and bn.bias.grad is not None

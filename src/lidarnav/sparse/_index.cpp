@@ -741,4 +741,21 @@ void ln_child_lists(const int64_t* parent, const int32_t* codes, int64_t n, int6
   }
 }
 
+// The rows of points [n, c] (x, y, z first) that are finite and at least sqrt(min_r2) from the
+// origin, in order, into out (room for n rows); returns their number. The same float32 arithmetic
+// as data.points.filter_points' torch ops (no FMA contraction), so the same rows.
+__attribute__((optimize("fp-contract=off"))) int64_t ln_filter_points(const float* points, int64_t n, int64_t c,
+                                                                      float min_r2, float* out) {
+  int64_t m = 0;
+  for (int64_t i = 0; i < n; ++i) {
+    const float* p = points + i * c;
+    const float r2 = p[0] * p[0] + p[1] * p[1] + p[2] * p[2];
+    float total = r2;
+    for (int64_t a = 3; a < c; ++a) total += p[a];
+    std::memcpy(out + m * c, p, c * sizeof(float));
+    m += (r2 >= min_r2) & std::isfinite(total);
+  }
+  return m;
+}
+
 }  // extern "C"

@@ -92,6 +92,7 @@ def _library() -> ctypes.CDLL | None:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     for name, args, res in [
         ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, i64], i64),
+        ("ln_filter_points", [ptr, i64, i64, ctypes.c_float, ptr], i64),
         ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, i64], i64),
         ("ln_child_lists", [ptr, ptr, i64, i64, ptr, ptr], None),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
@@ -161,6 +162,16 @@ def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     m = getattr(_library(), f"ln_unique_inverse_{_SUFFIX[keys.dtype]}")(_p(keys), n, _p(uniq), _p(inverse),
                                                                          torch.get_num_threads())
     return uniq[:m].clone(), inverse
+
+
+def filter_points(points: torch.Tensor, min_range: float) -> torch.Tensor:
+    """Native only (data.points.filter_points has the torch path): the finite rows of float32
+    points [N, C] at least min_range from the origin, in order, the same rows as the torch path."""
+    points = _contiguous(points)
+    n, c = points.shape
+    out = torch.empty(n, c, dtype=torch.float32)
+    m = _library().ln_filter_points(_p(points), n, c, min_range * min_range, _p(out))
+    return out[:m].clone()
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

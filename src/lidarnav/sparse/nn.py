@@ -28,15 +28,24 @@ class BatchNorm(nn.BatchNorm1d):
 
     def scale_shift(self) -> tuple[torch.Tensor, torch.Tensor] | None:
         """(scale, shift) of the eval-mode map x * scale + shift, or None while it normalises by
-        batch statistics (training, or no running statistics)."""
+        batch statistics (training, or no running statistics). Cached until a statistic or
+        parameter changes (the tensors and their in-place versions key it): recomputing it is a
+        dozen small ops per layer and pass."""
         if self.training or not self.track_running_stats or self.running_mean is None:
             return None
+        tensors = (self.running_mean, self.running_var, self.weight, self.bias)
+        key = tuple((id(t), t._version) if t is not None else None for t in tensors) + (self.eps, torch.is_grad_enabled())
+        cached = getattr(self, "_scale_shift", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
         scale = torch.rsqrt(self.running_var + self.eps)
         if self.weight is not None:
             scale = scale * self.weight
         shift = -self.running_mean * scale
         if self.bias is not None:
             shift = shift + self.bias
+        if not (scale.requires_grad or shift.requires_grad):  # a graph's part is never reused
+            self._scale_shift = (key, (scale, shift))
         return scale, shift
 
 
