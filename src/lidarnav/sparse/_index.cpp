@@ -577,18 +577,36 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
   std::vector<int32_t> grid(3 * n);
   int64_t lo[3], hi[3];
   bool far = false;
-  for (int a = 0; a < 3; ++a) {  // axis by axis, branch-free
-    int32_t amin = std::numeric_limits<int32_t>::max(), amax = std::numeric_limits<int32_t>::min();
-    for (int64_t i = 0; i < n; ++i) {
-      const float g = std::floor(points[i * c + a] / voxel_size);
-      far |= !(std::fabs(g) < 1073741824.0f);
-      const int32_t v = static_cast<int32_t>(g);
-      grid[3 * i + a] = v;
-      amin = std::min(amin, v);
-      amax = std::max(amax, v);
+  {  // branch-free; with four columns, one vector division per point
+    typedef float v4 __attribute__((vector_size(16)));
+    typedef float v4u __attribute__((vector_size(16), aligned(4), may_alias));
+    const v4 size = {voxel_size, voxel_size, voxel_size, voxel_size};
+    int32_t amin[3], amax[3];
+    for (int a = 0; a < 3; ++a) {
+      amin[a] = std::numeric_limits<int32_t>::max();
+      amax[a] = std::numeric_limits<int32_t>::min();
     }
-    lo[a] = amin;
-    hi[a] = amax;
+    for (int64_t i = 0; i < n; ++i) {
+      float q[4];
+      if (c == 4) {
+        const v4 d = *reinterpret_cast<const v4u*>(points + 4 * i) / size;
+        for (int a = 0; a < 3; ++a) q[a] = d[a];
+      } else {
+        for (int a = 0; a < 3; ++a) q[a] = points[i * c + a] / voxel_size;
+      }
+      for (int a = 0; a < 3; ++a) {
+        const float g = std::floor(q[a]);
+        far |= !(std::fabs(g) < 1073741824.0f);
+        const int32_t v = static_cast<int32_t>(g);
+        grid[3 * i + a] = v;
+        amin[a] = std::min(amin[a], v);
+        amax[a] = std::max(amax[a], v);
+      }
+    }
+    for (int a = 0; a < 3; ++a) {
+      lo[a] = amin[a];
+      hi[a] = amax[a];
+    }
   }
   if (far) return -1;
   // exact mixed-radix keys over the bounding box, lexicographic in (x, y, z)
