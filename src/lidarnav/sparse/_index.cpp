@@ -10,6 +10,7 @@
 #include <cstdint>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #include <utility>
 #include <vector>
 
@@ -236,6 +237,20 @@ typedef float v8u __attribute__((vector_size(32), aligned(4), may_alias));
 // on the FMA ports).
 inline v8 splat(float v) { return v8{v, v, v, v, v, v, v, v}; }
 
+// The forward conv's register: 16 floats where the CPU has AVX-512 (half the loads per
+// multiply-add of 8), else 8.
+#if defined(__AVX512F__)
+constexpr int kLanes = 16;
+typedef float vw __attribute__((vector_size(64)));
+typedef float vwu __attribute__((vector_size(64), aligned(4), may_alias));
+inline vw splatw(float v) { return vw{v, v, v, v, v, v, v, v, v, v, v, v, v, v, v, v}; }
+#else
+constexpr int kLanes = 8;
+typedef v8 vw;
+typedef v8u vwu;
+inline vw splatw(float v) { return splat(v); }
+#endif
+
 // What a conv's output goes through before it is stored (each part optional): times scale plus
 // shift per output channel (an eval-mode BatchNorm), plus a residual row, then ReLU.
 struct Epilogue {
@@ -244,10 +259,10 @@ struct Epilogue {
   const float* residual;  // [n_out, cout]
   bool relu;
 
-  v8 apply(v8 v, int64_t s, int64_t cout, int64_t o) const {
-    if (scale) v = v * *reinterpret_cast<const v8u*>(scale + o) + *reinterpret_cast<const v8u*>(shift + o);
-    if (residual) v += *reinterpret_cast<const v8u*>(residual + s * cout + o);
-    if (relu) v = v > v8{} ? v : v8{};
+  vw apply(vw v, int64_t s, int64_t cout, int64_t o) const {
+    if (scale) v = v * *reinterpret_cast<const vwu*>(scale + o) + *reinterpret_cast<const vwu*>(shift + o);
+    if (residual) v += *reinterpret_cast<const vwu*>(residual + s * cout + o);
+    if (relu) v = v > vw{} ? v : vw{};
     return v;
   }
   float apply(float v, int64_t s, int64_t cout, int64_t o) const {
@@ -261,19 +276,18 @@ struct Epilogue {
 // out[s, :] = sum over the pairs (k, r) of output s of x[r, :] @ w[k], the pairs of s being
 // (lists[2 e], lists[2 e + 1]) for ptr[s] <= e < ptr[s + 1] (ln_row_ptr). Every output
 // row is one thread's and summed in a fixed order, so the bits do not depend on the thread count.
-// NB registers of 8 output channels hold the sum, in P partial sums over interleaved input
+// NB registers of kLanes output channels hold the sum, in P partial sums over interleaved input
 // channels so that P * NB independent FMA chains hide the FMA latency.
-template <int NB>
+template <int NB, int P>
 void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
-  constexpr int P = NB == 1 ? 8 : NB == 2 ? 4 : NB <= 4 ? 2 : 1;
 #pragma omp parallel for num_threads(threads) schedule(static, 256)
   for (int64_t s = 0; s < n_out; ++s) {
-    v8 acc[P][NB];
+    vw acc[P][NB];
 #pragma GCC unroll 8
     for (int p = 0; p < P; ++p)
 #pragma GCC unroll 8
-      for (int b = 0; b < NB; ++b) acc[p][b] = v8{};
+      for (int b = 0; b < NB; ++b) acc[p][b] = vw{};
     const int32_t* pairs = lists + 2 * ptr[s];
     for (int64_t e = 0; e < ptr[s + 1] - ptr[s]; ++e) {
       const float* xr = x + static_cast<int64_t>(pairs[2 * e + 1]) * cin;
@@ -282,26 +296,26 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
       for (; c + P <= cin; c += P) {
 #pragma GCC unroll 8
         for (int p = 0; p < P; ++p) {
-          const v8 v = splat(xr[c + p]);
+          const vw v = splatw(xr[c + p]);
           const float* wc = wk + (c + p) * cout;
 #pragma GCC unroll 8
-          for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
+          for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
         }
       }
       for (; c < cin; ++c) {
-        const v8 v = splat(xr[c]);
+        const vw v = splatw(xr[c]);
         const float* wc = wk + c * cout;
 #pragma GCC unroll 8
-        for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
+        for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
       }
     }
     float* dst = out + s * cout + c0;
 #pragma GCC unroll 8
     for (int b = 0; b < NB; ++b) {
-      v8 sum = acc[0][b];
+      vw sum = acc[0][b];
 #pragma GCC unroll 8
       for (int p = 1; p < P; ++p) sum += acc[p][b];
-      *reinterpret_cast<v8u*>(dst + 8 * b) = ep.apply(sum, s, cout, c0 + 8 * b);
+      *reinterpret_cast<vwu*>(dst + kLanes * b) = ep.apply(sum, s, cout, c0 + kLanes * b);
     }
   }
 }
@@ -311,20 +325,19 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
 // row's running sum parked in an L1 buffer between its pairs. Each row still sums its pairs in
 // offset order (its pairs are sorted by offset, so one cursor per row finds them).
 constexpr int kBlock = 32;
-template <int NB>
+template <int NB, int P>
 void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                   int64_t kv, const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
-  constexpr int P = NB == 1 ? 8 : NB == 2 ? 4 : NB <= 4 ? 2 : 1;
   const int64_t blocks = (n_out + kBlock - 1) / kBlock;
 #pragma omp parallel for num_threads(threads) schedule(static, 8)
   for (int64_t blk = 0; blk < blocks; ++blk) {
     const int64_t s0 = blk * kBlock, rows = std::min<int64_t>(kBlock, n_out - s0);
-    v8 sum[kBlock][NB];
+    vw sum[kBlock][NB];
     int64_t cur[kBlock];
     for (int64_t i = 0; i < rows; ++i) {
       cur[i] = ptr[s0 + i];
 #pragma GCC unroll 8
-      for (int b = 0; b < NB; ++b) sum[i][b] = v8{};
+      for (int b = 0; b < NB; ++b) sum[i][b] = vw{};
     }
     for (int64_t k = 0; k < kv; ++k) {
       const float* wk = w + k * cin * cout + c0;
@@ -333,30 +346,30 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
         if (e == ptr[s0 + i + 1] || lists[2 * e] != k) continue;
         cur[i] = e + 1;
         const float* xr = x + static_cast<int64_t>(lists[2 * e + 1]) * cin;
-        v8 acc[P][NB];
+        vw acc[P][NB];
 #pragma GCC unroll 8
         for (int p = 0; p < P; ++p)
 #pragma GCC unroll 8
-          for (int b = 0; b < NB; ++b) acc[p][b] = v8{};
+          for (int b = 0; b < NB; ++b) acc[p][b] = vw{};
         int64_t c = 0;
         for (; c + P <= cin; c += P) {
 #pragma GCC unroll 8
           for (int p = 0; p < P; ++p) {
-            const v8 v = splat(xr[c + p]);
+            const vw v = splatw(xr[c + p]);
             const float* wc = wk + (c + p) * cout;
 #pragma GCC unroll 8
-            for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
+            for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
           }
         }
         for (; c < cin; ++c) {
-          const v8 v = splat(xr[c]);
+          const vw v = splatw(xr[c]);
           const float* wc = wk + c * cout;
 #pragma GCC unroll 8
-          for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const v8u*>(wc + 8 * b);
+          for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
         }
 #pragma GCC unroll 8
         for (int b = 0; b < NB; ++b) {
-          v8 pair = acc[0][b];
+          vw pair = acc[0][b];
 #pragma GCC unroll 8
           for (int p = 1; p < P; ++p) pair += acc[p][b];
           sum[i][b] += pair;
@@ -366,21 +379,37 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
     for (int64_t i = 0; i < rows; ++i)
 #pragma GCC unroll 8
       for (int b = 0; b < NB; ++b)
-        *reinterpret_cast<v8u*>(out + (s0 + i) * cout + c0 + 8 * b) = ep.apply(sum[i][b], s0 + i, cout, c0 + 8 * b);
+        *reinterpret_cast<vwu*>(out + (s0 + i) * cout + c0 + kLanes * b) = ep.apply(sum[i][b], s0 + i, cout, c0 + kLanes * b);
   }
 }
 
-// One tile of NB * 8 output channels, by rows or by blocks (when w's tile outgrows L1).
+// Enough partial sums for NB * P >= 8 FMA chains, but no more than the input channels fill.
+template <int NB, bool Blocked>
+void conv_partials(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out, int64_t kv,
+                   const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
+  constexpr int P = NB == 1 ? 8 : NB == 2 ? 4 : NB <= 4 ? 2 : 1;
+  auto run = [&](auto partials) {
+    constexpr int Q = decltype(partials)::value;
+    if constexpr (Blocked) conv_blocked<NB, Q>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, threads);
+    else conv_rows<NB, Q>(x, cin, ptr, lists, n_out, w, cout, c0, out, ep, threads);
+  };
+  if (cin >= P) run(std::integral_constant<int, P>{});
+  else if (cin >= 4 && P >= 4) run(std::integral_constant<int, (P >= 4 ? 4 : 1)>{});
+  else if (cin >= 2 && P >= 2) run(std::integral_constant<int, (P >= 2 ? 2 : 1)>{});
+  else run(std::integral_constant<int, 1>{});
+}
+
+// One tile of NB * kLanes output channels, by rows or by blocks (when w's tile outgrows L1).
 template <int NB>
 void conv_tile(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out, int64_t kv,
                const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
-  if (kv * cin * NB * 8 * static_cast<int64_t>(sizeof(float)) > (32 << 10))
-    conv_blocked<NB>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, threads);
+  if (kv * cin * NB * kLanes * static_cast<int64_t>(sizeof(float)) > (32 << 10))
+    conv_partials<NB, true>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, threads);
   else
-    conv_rows<NB>(x, cin, ptr, lists, n_out, w, cout, c0, out, ep, threads);
+    conv_partials<NB, false>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, threads);
 }
 
-// Output channels not in whole blocks of 8.
+// Output channels not in whole registers.
 void conv_rows_any(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                    const float* w, int64_t cout, int64_t c0, int64_t width, float* out, const Epilogue& ep,
                    int threads) {
@@ -552,8 +581,9 @@ void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t
   const int t = static_cast<int>(std::max<int64_t>(1, threads));
   const Epilogue ep{scale, shift, residual, relu != 0};
   int64_t c0 = 0;
-  for (; c0 + 64 <= cout; c0 += 64) conv_tile<8>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t);
-  switch ((cout - c0) / 8) {  // what is left in whole blocks of 8, then the remainder
+  constexpr int kTile = 64 / kLanes;  // registers per tile of 64 output channels
+  for (; c0 + 64 <= cout; c0 += 64) conv_tile<kTile>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t);
+  switch ((cout - c0) / kLanes) {  // what is left in whole registers, then the remainder
     case 1: conv_tile<1>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
     case 2: conv_tile<2>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
     case 3: conv_tile<3>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
@@ -563,7 +593,7 @@ void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t
     case 7: conv_tile<7>(x, cin, ptr, lists, n_out, kv, w, cout, c0, out, ep, t); break;
     default: break;
   }
-  c0 += (cout - c0) / 8 * 8;
+  c0 += (cout - c0) / kLanes * kLanes;
   if (c0 < cout) conv_rows_any(x, cin, ptr, lists, n_out, w, cout, c0, cout - c0, out, ep, t);
 }
 
