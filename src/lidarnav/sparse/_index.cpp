@@ -273,6 +273,28 @@ struct Epilogue {
   }
 };
 
+// acc += one pair's product x[r, :] @ w[k][:, tile] (xr = x[r], wk = w[k] at the tile), input
+// channels in turn into the P partial sums (the last cin mod P into the first).
+template <int NB, int P>
+inline void pair_product(const float* xr, const float* wk, int64_t cin, int64_t cout, vw (&acc)[P][NB]) {
+  int64_t c = 0;
+  for (; c + P <= cin; c += P) {
+#pragma GCC unroll 8
+    for (int p = 0; p < P; ++p) {
+      const vw v = splatw(xr[c + p]);
+      const float* wc = wk + (c + p) * cout;
+#pragma GCC unroll 8
+      for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
+    }
+  }
+  for (; c < cin; ++c) {
+    const vw v = splatw(xr[c]);
+    const float* wc = wk + c * cout;
+#pragma GCC unroll 8
+    for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
+  }
+}
+
 // out[s, :] = sum over the pairs (k, r) of output s of x[r, :] @ w[k], the pairs of s being
 // (lists[2 e], lists[2 e + 1]) for ptr[s] <= e < ptr[s + 1] (ln_row_ptr). Every output
 // row is one thread's and summed in a fixed order, so the bits do not depend on the thread count.
@@ -290,24 +312,8 @@ void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
       for (int b = 0; b < NB; ++b) acc[p][b] = vw{};
     const int32_t* pairs = lists + 2 * ptr[s];
     for (int64_t e = 0; e < ptr[s + 1] - ptr[s]; ++e) {
-      const float* xr = x + static_cast<int64_t>(pairs[2 * e + 1]) * cin;
-      const float* wk = w + static_cast<int64_t>(pairs[2 * e]) * cin * cout + c0;
-      int64_t c = 0;
-      for (; c + P <= cin; c += P) {
-#pragma GCC unroll 8
-        for (int p = 0; p < P; ++p) {
-          const vw v = splatw(xr[c + p]);
-          const float* wc = wk + (c + p) * cout;
-#pragma GCC unroll 8
-          for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
-        }
-      }
-      for (; c < cin; ++c) {
-        const vw v = splatw(xr[c]);
-        const float* wc = wk + c * cout;
-#pragma GCC unroll 8
-        for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
-      }
+      pair_product<NB, P>(x + static_cast<int64_t>(pairs[2 * e + 1]) * cin,
+                          w + static_cast<int64_t>(pairs[2 * e]) * cin * cout + c0, cin, cout, acc);
     }
     float* dst = out + s * cout + c0;
 #pragma GCC unroll 8
@@ -345,28 +351,12 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
         const int64_t e = cur[i];
         if (e == ptr[s0 + i + 1] || lists[2 * e] != k) continue;
         cur[i] = e + 1;
-        const float* xr = x + static_cast<int64_t>(lists[2 * e + 1]) * cin;
         vw acc[P][NB];
 #pragma GCC unroll 8
         for (int p = 0; p < P; ++p)
 #pragma GCC unroll 8
           for (int b = 0; b < NB; ++b) acc[p][b] = vw{};
-        int64_t c = 0;
-        for (; c + P <= cin; c += P) {
-#pragma GCC unroll 8
-          for (int p = 0; p < P; ++p) {
-            const vw v = splatw(xr[c + p]);
-            const float* wc = wk + (c + p) * cout;
-#pragma GCC unroll 8
-            for (int b = 0; b < NB; ++b) acc[p][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
-          }
-        }
-        for (; c < cin; ++c) {
-          const vw v = splatw(xr[c]);
-          const float* wc = wk + c * cout;
-#pragma GCC unroll 8
-          for (int b = 0; b < NB; ++b) acc[0][b] += v * *reinterpret_cast<const vwu*>(wc + kLanes * b);
-        }
+        pair_product<NB, P>(x + static_cast<int64_t>(lists[2 * e + 1]) * cin, wk, cin, cout, acc);
 #pragma GCC unroll 8
         for (int b = 0; b < NB; ++b) {
           vw pair = acc[0][b];
