@@ -1,9 +1,11 @@
 """lidarnav.sparse: a sparse 3D convolution engine in PyTorch (depends on torch alone).
 
-Sites are exact integer coordinates; kernel maps are built on the tensor's device (3x3x3 maps read
-off the next coarser grid's, others by sorted search over exact packed keys) and cached per
-stride, so every conv of a level shares one; convs run as gather-GEMM-scatter with a custom
-backward that reuses the maps. See conv.py for the semantics.
+Sites are exact integer coordinates; kernel maps are built on the tensor's device from exact
+packed keys and cached per stride, so every conv of a level shares one; a custom backward reuses
+them. On CPU the index work and the convolutions run in a small C++ library compiled on first use
+(native.py: merge walks over the sorted keys, row-wise convolutions in registers); on CUDA, and
+wherever that library is unavailable, the same steps run as torch ops (3x3x3 maps read off the
+next coarser grid's, gather-GEMM-scatter). See conv.py for the semantics.
 """
 
 from . import native

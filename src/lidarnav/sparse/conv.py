@@ -1,4 +1,4 @@
-"""Sparse 3D convolutions by gather-GEMM-scatter over cached kernel maps.
+"""Sparse 3D convolutions over cached kernel maps.
 
 Semantics (all kinds): ``weight`` is [k^3, Cin, Cout]; offset i is
 o_i = (ax, ay, az) - (k - 1) // 2 for (ax, ay, az) in itertools.product(range(k), repeat=3), and
@@ -9,9 +9,12 @@ missing input sites contributing nothing: exactly torch.nn.functional.conv3d wit
 (k - 1) // 2 and stride s, read at the output sites. The inverse conv is conv_transpose3d with
 the same stride and padding: out[s * p + o_i] += in[p] @ weight[i].
 
-Execution: the identity offset of a submanifold conv is one direct matmul; the other offsets are
-bucketed by pair count (kmap.ExecPlan): one gather of all pair rows, one bmm per bucket, and one
-sparse matmul that adds every product into its output row.
+Execution: float32 on CPU runs natively, output row by output row over the map's CSR row lists
+(native.list_conv; the input gradient is the transposed conv, the weight gradient
+native.weight_grad). Otherwise gather-GEMM-scatter in torch ops: the identity offset of a
+submanifold conv is one direct matmul; the other offsets are bucketed by pair count
+(kmap.ExecPlan): one gather of all pair rows, one bmm per bucket, and one sparse matmul that adds
+every product into its output row.
 """
 
 from __future__ import annotations
