@@ -19,5 +19,5 @@ __all__ = [
     "SparseTensor", "sparse_collate", "MapCache", "voxelize", "KernelMap", "kernel_offsets",
     "SubMConv3d", "SparseConv3d", "SparseInverseConv3d", "sparse_conv", "count_macs",
     "set_deterministic", "BatchNorm", "ReLU", "conv_bn", "GlobalAvgPool", "GlobalMaxPool",
-    "global_avg_pool", "global_max_pool",
+    "global_avg_pool", "global_max_pool", "native",
 ]
