@@ -120,7 +120,8 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
 // The hits of one run of L consecutive deltas from walk position pr (see neighbour_rows), appended
 // branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count.
 template <int L>
-inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q, int32_t j0, int32_t* dst, int64_t e) {
+inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q, int32_t j0, int32_t* dst,
+                          int64_t e) {
 #pragma GCC unroll 8
   for (int m = 0; m < L; ++m) {
     int64_t hit = n;
@@ -369,7 +370,8 @@ void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t
     for (int64_t i = 0; i < rows; ++i)
 #pragma GCC unroll 8
       for (int b = 0; b < NB; ++b)
-        *reinterpret_cast<vwu*>(out + (s0 + i) * cout + c0 + kLanes * b) = ep.apply(sum[i][b], s0 + i, cout, c0 + kLanes * b);
+        *reinterpret_cast<vwu*>(out + (s0 + i) * cout + c0 + kLanes * b) =
+            ep.apply(sum[i][b], s0 + i, cout, c0 + kLanes * b);
   }
 }
 
@@ -753,7 +755,8 @@ void ln_weight_grad(const float* x, int64_t cin, const float* grad, int64_t cout
       for (int64_t c = 0; c < cin; ++c) {
         float sum = 0.0f;
         for (int64_t e = lo; e < hi; ++e)
-          sum += x[static_cast<int64_t>(cols[2 * e + 1]) * cin + c] * grad[static_cast<int64_t>(cols[2 * e]) * cout + o];
+          sum += x[static_cast<int64_t>(cols[2 * e + 1]) * cin + c] *
+                 grad[static_cast<int64_t>(cols[2 * e]) * cout + o];
         dwk[c * cout + o] = sum;
       }
   }

@@ -295,7 +295,8 @@ class SparseConv3d(_SparseConvNd):
 
     def target(self, x: SparseTensor):
         coarse, kmap = x.maps.downsample(x.stride, self.kernel_size, self.stride)
-        return kmap, lambda feats: SparseTensor._derived(feats, coarse, x.stride * self.stride, x.batch_size, x.maps)
+        stride = x.stride * self.stride
+        return kmap, lambda feats: SparseTensor._derived(feats, coarse, stride, x.batch_size, x.maps)
 
     def extra_repr(self) -> str:
         return super().extra_repr() + f", stride={self.stride}"

@@ -158,10 +158,12 @@ class KernelMap:
         if self._table is None:
             in_idx, out_idx = self._pair_lists()
             dev = in_idx[0].device
+            kv = self.kernel_volume
             counts = torch.tensor([t.numel() for t in in_idx], device=dev)
-            slots = torch.cat(out_idx) * self.kernel_volume + torch.arange(self.kernel_volume, device=dev).repeat_interleave(counts)
-            table = torch.full((self.n_out * self.kernel_volume,), self.n_in, dtype=torch.int32, device=dev)
-            self._table = table.index_put_((slots,), torch.cat(in_idx).to(torch.int32)).view(self.n_out, self.kernel_volume)
+            offsets = torch.arange(kv, device=dev).repeat_interleave(counts)
+            table = torch.full((self.n_out * kv,), self.n_in, dtype=torch.int32, device=dev)
+            table.index_put_((torch.cat(out_idx) * kv + offsets,), torch.cat(in_idx).to(torch.int32))
+            self._table = table.view(self.n_out, kv)
         return self._table
 
     def row_lists(self) -> tuple[torch.Tensor, torch.Tensor]:

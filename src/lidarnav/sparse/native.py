@@ -207,7 +207,8 @@ def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]
     return coarse[:m].clone(), keys[:m].clone(), inverse, codes
 
 
-def child_lists(parent: torch.Tensor, codes: torch.Tensor, n_coarse: int, slots: int) -> tuple[torch.Tensor, torch.Tensor]:
+def child_lists(parent: torch.Tensor, codes: torch.Tensor, n_coarse: int, slots: int
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """Native only: the row lists (row_lists) of a strided conv with kernel = stride, whose gather
     table is kmap.child_table: coarse row u's pairs (block code, fine row), in code order."""
     parent, codes = _contiguous(parent, torch.int64), _contiguous(codes, torch.int32)

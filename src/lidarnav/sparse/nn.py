@@ -34,7 +34,8 @@ class BatchNorm(nn.BatchNorm1d):
         if self.training or not self.track_running_stats or self.running_mean is None:
             return None
         tensors = (self.running_mean, self.running_var, self.weight, self.bias)
-        key = tuple((id(t), t._version) if t is not None else None for t in tensors) + (self.eps, torch.is_grad_enabled())
+        key = tuple((id(t), t._version) if t is not None else None for t in tensors)
+        key += (self.eps, torch.is_grad_enabled())
         cached = getattr(self, "_scale_shift", None)
         if cached is not None and cached[0] == key:
             return cached[1]

@@ -64,10 +64,10 @@ class MapCache:
     def _half(self, stride: int, kernel_size: int, dilation: int) -> torch.Tensor:
         """Half table of a submanifold map in the tensor's rows (kmap.search_half); cached.
 
-        The torch path (natively, submanifold maps of sorted sites come from search_rows): a 3x3x3 map of a grid
-        with at least SEARCH_BELOW sites is read off the stride-2 grid's neighbour table
-        (kmap.half_from_parent), built the same way in turn; smaller grids, and those whose
-        stride-2 grid is no smaller, are searched."""
+        The torch path (natively, submanifold maps of sorted sites come from search_rows): a
+        3x3x3 map of a grid with at least SEARCH_BELOW sites is read off the stride-2 grid's
+        neighbour table (kmap.half_from_parent), built the same way in turn; smaller grids, and
+        those whose stride-2 grid is no smaller, are searched."""
         key = ("half", stride, kernel_size, dilation)
         half = self._store.get(key)
         if half is None:
@@ -131,7 +131,8 @@ class MapCache:
             parent, codes = self._coarse(stride, factor)
             packer, keys, _ = self._keys(stride * factor)
             fine = self.coords(stride)
-            entry = (self.coords(stride * factor), strided_map(fine, keys, packer, parent, codes, kernel_size, factor))
+            kmap = strided_map(fine, keys, packer, parent, codes, kernel_size, factor)
+            entry = (self.coords(stride * factor), kmap)
             self._store[key] = entry
         return entry
 
