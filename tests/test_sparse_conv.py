@@ -25,7 +25,7 @@ def engine(request):
             yield request.param
     else:
         if not native.available(torch.zeros(0)):
-            pytest.skip("native index primitives unavailable (no C++ compiler)")
+            pytest.skip("native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
         yield request.param
 
 

@@ -18,7 +18,7 @@ from lidarnav.sparse.coords import CoordPacker, coarse_keys
 from lidarnav.sparse.kmap import neighbour_table, search_half, search_rows, transpose_table
 
 pytestmark = pytest.mark.skipif(not native.available(torch.zeros(0)),
-                                reason="native index primitives unavailable (no C++ compiler)")
+                                reason="native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
 
 
 def sites(n: int, seed: int, extent: int = 60) -> torch.Tensor:
