@@ -160,3 +160,8 @@ def test_falls_back_to_torch_ops_without_a_compiler(tmp_path):
     assert out.stdout.startswith("False 3") and "using torch ops" in out.stdout
     out = _python(code, LIDARNAV_NATIVE="0")
     assert out.stdout.startswith("False 3") and "using torch ops" not in out.stdout
+
+
+def test_library_path_is_the_loaded_library():
+    path = native.library_path()
+    assert path is not None and path.exists() and path.suffix == ".so"

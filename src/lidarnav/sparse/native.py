@@ -117,6 +117,12 @@ def _library() -> ctypes.CDLL | None:
     return lib
 
 
+def library_path() -> Path | None:
+    """The compiled library in use, or None when the torch ops run instead."""
+    lib = _library()
+    return Path(lib._name) if lib is not None else None
+
+
 def available(t: torch.Tensor) -> bool:
     """Whether the native primitives serve tensor `t` (a CPU tensor, library loaded, not disabled)."""
     return t.device.type == "cpu" and not _forced_off and _library() is not None
