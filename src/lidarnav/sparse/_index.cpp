@@ -35,8 +35,9 @@ void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bit
   for (int shift = 0; shift < bits; shift += kDigitBits) {
 #pragma omp parallel num_threads(threads)
     {
-      const int t = omp_get_thread_num();
-      const int64_t lo = n * t / threads, hi = n * (t + 1) / threads;
+      // the team may be smaller than asked (a nested call): the parts follow the team
+      const int parts = omp_get_num_threads(), t = omp_get_thread_num();
+      const int64_t lo = n * t / parts, hi = n * (t + 1) / parts;
       int64_t* mine = count.data() + static_cast<size_t>(t) * kDigits;
       std::fill(mine, mine + kDigits, 0);
       for (int64_t i = lo; i < hi; ++i) ++mine[(val[i] >> shift) & (kDigits - 1)];
@@ -45,7 +46,7 @@ void radix_sort(U* val, int32_t* idx, U* val2, int32_t* idx2, int64_t n, int bit
       {
         int64_t sum = 0;
         for (int d = 0; d < kDigits; ++d)
-          for (int u = 0; u < threads; ++u) {
+          for (int u = 0; u < parts; ++u) {
             int64_t& c = count[static_cast<size_t>(u) * kDigits + d];
             const int64_t k = c;
             c = sum;
@@ -143,10 +144,9 @@ inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q,
 // where keys[i] + d would sit, and since keys are unique integers, key keys[i] + d + m can only be
 // in one of the next m + 1 slots. Site by site, all walks advance together. The walks' first steps,
 // the slot checks and the appends are branch-free (the walk's branch is what costs on random
-// sites); `keys` gets kMaxRun + 1 sentinels above every query. Each of `threads` OpenMP threads
-// takes a range of sites and writes its pairs where its sites' could be at most (kv each; `pairs`
-// has room for n kv), and the ranges are then moved together: the result does not depend on the
-// split.
+// sites); `keys` gets kMaxRun + 1 sentinels above every query. The sites are cut into chunks, each
+// written where its sites' pairs could be at most (kv each; `pairs` has room for n kv), and the
+// chunks are then moved together: the result does not depend on the split.
 template <typename K>
 int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr, int32_t* pairs,
                        int threads) {
@@ -167,10 +167,13 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
   padded.resize(n + kMaxRun + 1, std::numeric_limits<int64_t>::max());
   const int64_t* keys = padded.data();
   threads = n < 4096 ? 1 : std::max(1, threads);
-  std::vector<int64_t> found(threads, 0);
-#pragma omp parallel for num_threads(threads) schedule(static, 1)
-  for (int t = 0; t < threads; ++t) {
-    const int64_t lo = n * t / threads, hi = n * (t + 1) / threads;
+  // several chunks a thread, handed out as threads come free: a thread slowed by another process
+  // on its core does not hold up the rest
+  const int64_t chunks = threads == 1 ? 1 : std::min<int64_t>(8 * threads, n / 1024);
+  std::vector<int64_t> found(chunks, 0);
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 1)
+  for (int64_t t = 0; t < chunks; ++t) {
+    const int64_t lo = n * t / chunks, hi = n * (t + 1) / chunks;
     if (lo == hi) continue;
     std::vector<int64_t> p(runs);
     for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
@@ -204,8 +207,8 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
     found[t] = e;
   }
   for (int64_t i = 0; i < n; ++i) ptr[i + 1] += ptr[i];
-  for (int t = 1; t < threads; ++t) {  // each range moves left onto the end of the previous one
-    const int64_t lo = n * t / threads;
+  for (int64_t t = 1; t < chunks; ++t) {  // each range moves left onto the end of the previous one
+    const int64_t lo = n * t / chunks;
     std::memmove(pairs + 2 * ptr[lo], pairs + 2 * lo * kv, found[t] * 2 * sizeof(int32_t));
   }
   return ptr[n];
@@ -304,7 +307,7 @@ inline void pair_product(const float* xr, const float* wk, int64_t cin, int64_t 
 template <int NB, int P>
 void conv_rows(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
-#pragma omp parallel for num_threads(threads) schedule(static, 256)
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 256)
   for (int64_t s = 0; s < n_out; ++s) {
     vw acc[P][NB];
 #pragma GCC unroll 8
@@ -336,7 +339,7 @@ template <int NB, int P>
 void conv_blocked(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                   int64_t kv, const float* w, int64_t cout, int64_t c0, float* out, const Epilogue& ep, int threads) {
   const int64_t blocks = (n_out + kBlock - 1) / kBlock;
-#pragma omp parallel for num_threads(threads) schedule(static, 8)
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 8)
   for (int64_t blk = 0; blk < blocks; ++blk) {
     const int64_t s0 = blk * kBlock, rows = std::min<int64_t>(kBlock, n_out - s0);
     vw sum[kBlock][NB];
@@ -405,7 +408,7 @@ void conv_tile(const float* x, int64_t cin, const int64_t* ptr, const int32_t* l
 void conv_rows_any(const float* x, int64_t cin, const int64_t* ptr, const int32_t* lists, int64_t n_out,
                    const float* w, int64_t cout, int64_t c0, int64_t width, float* out, const Epilogue& ep,
                    int threads) {
-#pragma omp parallel for num_threads(threads) schedule(static, 256)
+#pragma omp parallel for num_threads(threads) schedule(dynamic, 256)
   for (int64_t s = 0; s < n_out; ++s) {
     float* dst = out + s * cout + c0;
     std::fill(dst, dst + width, 0.0f);
@@ -535,7 +538,7 @@ int64_t ln_bin_order_i64(const int64_t* keys, int64_t n, int64_t bins, int64_t* 
 void ln_row_ptr(const int32_t* table, int64_t ts, int64_t tk, int64_t n_out, int64_t kv, int64_t n_in,
                 int64_t* ptr, int64_t threads) {
   ptr[0] = 0;
-#pragma omp parallel for num_threads(static_cast<int>(std::max<int64_t>(1, threads))) schedule(static, 1024)
+#pragma omp parallel for num_threads(static_cast<int>(std::max<int64_t>(1, threads))) schedule(dynamic, 1024)
   for (int64_t s = 0; s < n_out; ++s) {
     int64_t e = 0;
     for (int64_t k = 0; k < kv; ++k) e += table[s * ts + k * tk] < n_in;
@@ -551,7 +554,7 @@ void ln_row_pairs(const int32_t* table, int64_t ts, int64_t tk, int64_t n_out, i
 #pragma omp parallel num_threads(static_cast<int>(std::max<int64_t>(1, threads)))
   {
     std::vector<int32_t> row(2 * kv + 2);
-#pragma omp for schedule(static, 1024)
+#pragma omp for schedule(dynamic, 1024)
     for (int64_t s = 0; s < n_out; ++s) {
       int64_t e = 0;
       for (int64_t k = 0; k < kv; ++k) {
@@ -641,7 +644,7 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
   const int64_t m = sorted_runs(keys.data(), n, order, first, t);
   // voxel by voxel: its points come in point order (the sort is stable), so each mean sums in
   // point order, as a serial index_add does
-#pragma omp parallel for num_threads(t) schedule(static, 1024)
+#pragma omp parallel for num_threads(t) schedule(dynamic, 1024)
   for (int64_t u = 0; u < m; ++u) {
     const int64_t i0 = order[first[u]];
     for (int a = 0; a < 3; ++a) coords[3 * u + a] = grid[3 * i0 + a];
