@@ -265,6 +265,11 @@ def _report(args: argparse.Namespace) -> int:
     return 0
 
 
+# The demo's failure: a blackout of 1 s (no returns, the plainest sensor failure and the one the
+# fusion is for; `lidarnav drive --failure-kinds` gives the others and their mix).
+DEMO_FAILURES = FaultConfig(kinds=("blackout",), frames=10)
+
+
 def _demo(args: argparse.Namespace) -> int:
     ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     if ckpt.exists():
@@ -274,9 +279,10 @@ def _demo(args: argparse.Namespace) -> int:
         note = (f"NO CHECKPOINT: {ckpt} does not exist, so only the expert reference (true pose, "
                 f"not a learned model) drives; train one (`lidarnav train`) or pass --checkpoint.")
         print(note)
-    scenarios = list(suite_scenarios("lane", 1, FaultConfig(), args.lane_m))
+    scenarios = list(suite_scenarios("lane", 1, DEMO_FAILURES, args.lane_m))
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
-    data["note"] = note + f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR failure every 50 m."
+    data["note"] = note + (f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR blackout (no returns) of "
+                           f"{DEMO_FAILURES.frames} frames every {DEMO_FAILURES.every_m:g} m.")
     print(lane_table(data["results"]))
     print(throughput_line(data))
     write_json(Path(args.out) / "results.json", _json_safe(data), indent=None)
