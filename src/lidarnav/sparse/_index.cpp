@@ -1,9 +1,9 @@
-// Index primitives of the sparse engine on CPU: each replaces a chain of torch ops whose
-// dispatch and sorts dominate a forward pass on a few cores (see native.py, which compiles this
-// file on first use and calls it through ctypes, and the torch-op twins that tests compare).
-// Plain C++ with no torch headers, so it compiles in about a second; OpenMP resolves to the
-// libgomp that torch has already loaded, so these loops share torch's thread pool. All loops are linear except
-// one radix sort; none allocates more than the caller's sizes.
+// The engine's native CPU path (see native.py, which compiles this file on first use and calls it
+// through ctypes; the torch-op twins are what the tests compare it with): the index work of a pass
+// (voxels, coarse grids, kernel maps as CSR row lists, their transposes) in linear loops and radix
+// sorts, and the convolutions forward and backward, each output row summed in vector registers.
+// Plain C++ with no torch headers, so it compiles in a few seconds; OpenMP resolves to the libgomp
+// that torch has already loaded, so these loops share torch's thread pool.
 
 #include <algorithm>
 #include <cmath>
@@ -118,17 +118,17 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
   return m;
 }
 
-// The hits of one run of L consecutive deltas from walk position pr (see neighbour_rows), appended
-// branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count.
-template <int L>
-inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q, int32_t j0, int32_t* dst,
-                          int64_t e) {
+// The hits of one run of `len` consecutive deltas from walk position pr (see neighbour_rows),
+// appended branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count. Inlined,
+// so that a literal length unrolls it.
+__attribute__((always_inline)) inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q,
+                                                         int32_t j0, int64_t len, int32_t* dst, int64_t e) {
 #pragma GCC unroll 8
-  for (int m = 0; m < L; ++m) {
+  for (int64_t m = 0; m < len; ++m) {
     int64_t hit = n;
 #pragma GCC unroll 8
-    for (int t = 0; t <= m; ++t) hit = keys[pr + t] == q + m ? pr + t : hit;
-    dst[2 * e] = j0 + m;
+    for (int64_t t = 0; t <= m; ++t) hit = keys[pr + t] == q + m ? pr + t : hit;
+    dst[2 * e] = j0 + static_cast<int32_t>(m);
     dst[2 * e + 1] = static_cast<int32_t>(hit);
     e += hit < n;
   }
@@ -190,16 +190,9 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
         p[r] = pr;
         const int32_t j0 = static_cast<int32_t>(run_first[r]);
         switch (run_len[r]) {  // the common lengths unrolled
-          case 1: e = append_run<1>(keys, n, pr, q, j0, dst, e); break;
-          case 3: e = append_run<3>(keys, n, pr, q, j0, dst, e); break;
-          default:
-            for (int64_t m = 0; m < run_len[r]; ++m) {
-              int64_t hit = n;
-              for (int64_t t2 = 0; t2 <= m; ++t2) hit = keys[pr + t2] == q + m ? pr + t2 : hit;
-              dst[2 * e] = j0 + static_cast<int32_t>(m);
-              dst[2 * e + 1] = static_cast<int32_t>(hit);
-              e += hit < n;
-            }
+          case 1: e = append_run(keys, n, pr, q, j0, 1, dst, e); break;
+          case 3: e = append_run(keys, n, pr, q, j0, 3, dst, e); break;
+          default: e = append_run(keys, n, pr, q, j0, run_len[r], dst, e);
         }
       }
       ptr[i + 1] = e - start;

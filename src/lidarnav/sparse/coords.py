@@ -102,7 +102,7 @@ def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
         return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
-    keys, inverse = native.unique_inverse(coarse_packer.pack(coarse))
+    keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
     return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor)
 
 

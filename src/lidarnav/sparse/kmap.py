@@ -1,8 +1,9 @@
 """Kernel maps: for every kernel offset, the (input row, output row) pairs a convolution touches.
 
-Built on the tensor's device with no Python loop over voxels: from exact packed keys (see
-coords.py) by sorted search, or, for 3x3x3 submanifold maps, read off the next coarser grid's
-neighbour table (half_from_parent). Offsets follow ``itertools.product(range(k), repeat=3)``:
+Built on the tensor's device with no Python loop over voxels, from exact packed keys (see
+coords.py): on CPU natively (search_rows: merge walks straight into CSR row lists), with torch ops
+by sorted search or, for 3x3x3 submanifold maps, read off the next coarser grid's neighbour table
+(half_from_parent). Offsets follow ``itertools.product(range(k), repeat=3)``:
 offset i is (ax, ay, az) - (k - 1) // 2 (times the dilation), az fastest.
 """
 

@@ -1,18 +1,18 @@
-"""The engine's native CPU path (_index.cpp): index primitives and the forward convolution.
+"""The engine's native CPU path (_index.cpp): the index work and the convolutions.
 
 On a few CPU cores the index work of a pass (unique voxels, kernel maps, scatter orders) is a
 long chain of small torch ops, dominated by sorts and dispatch, and a gather-GEMM-scatter conv
-moves every pair's row through memory twice. _index.cpp does each index step in one linear loop
-(one radix sort for unique keys), and the forward conv row by row from a gather table, each
-output's sum in registers (fixed order: the same bits at any thread count). It is plain C++
-without torch headers, compiled with the system compiler (``$CXX``, else ``c++``) on first use
-into a cache (``$LIDARNAV_CACHE_DIR``, else ``~/.cache/lidarnav``) keyed by its source, flags and
-CPU, and called through ctypes on the tensors' memory.
+moves every pair's row through memory twice. _index.cpp does each index step in linear loops and
+radix sorts, and the convolutions (forward, input and weight gradients) row by row from CSR row
+lists, each output's sum in registers (fixed order: the same bits at any thread count). It is
+plain C++ without torch headers, compiled with the system compiler (``$CXX``, else ``c++``) on
+first use into a cache (``$LIDARNAV_CACHE_DIR``, else ``~/.cache/lidarnav``) keyed by its source,
+flags and CPU, and called through ctypes on the tensors' memory.
 
 Every step has a torch-op twin: it runs on CUDA, for float64, on CPU when no compiler is found
 (with one warning), and when ``LIDARNAV_NATIVE=0`` or inside ``torch_ops_only()``. Index results
 are equal on both paths and conv results equal to rounding; the tests check both paths against
-the dense references and each other. The backward always runs the torch ops.
+the dense references and each other.
 """
 
 from __future__ import annotations
