@@ -8,7 +8,8 @@ engine, checks that both give the same output, and times them in alternating pas
 KITTI scan (voxelization and kernel maps included). The headline figure is the median over the
 pairs of consecutive passes of their time ratio, which a load change disturbs least.
 `--ref torch-ops` compares the current engine with itself run on torch ops alone (the CUDA path,
-without the native CPU code).
+without the native CPU code); `--maps` times the index work alone (voxels and every level's
+kernel maps, compared by their row lists).
 
     python benchmarks/engine_ab.py --ref HEAD~3 --threads 1 --voxel-size 0.4 --json bench-results/engine_ab.json
     python benchmarks/engine_ab.py --ref torch-ops
@@ -80,6 +81,19 @@ def one_pass(sp, net, points: torch.Tensor, voxel_size: float, train: bool) -> t
         return net(x).feats
 
 
+def index_pass(sp, points: torch.Tensor, voxel_size: float, levels: int = 4) -> torch.Tensor:
+    """A forward's index work alone: voxels, and the row lists of every level's submanifold and
+    stride-2 maps (all of them, flattened, to compare the engines by)."""
+    coords, feats, _ = sp.voxelize(points, voxel_size)
+    x = sp.sparse_collate([coords], [feats])
+    lists, stride = [coords.view(-1).long()], 1
+    for _ in range(levels):
+        for kmap in (x.maps.submanifold(stride, 3, 1), x.maps.downsample(stride, 2, 2)[1]):
+            lists += [t.reshape(-1).long() for t in kmap.row_lists()]
+        stride *= 2
+    return torch.cat(lists)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ref", required=True,
@@ -87,9 +101,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--voxel-size", type=float, default=VOXEL_SIZE)
     parser.add_argument("--train", action="store_true", help="time forward + backward instead of the forward")
+    parser.add_argument("--maps", action="store_true",
+                        help="time the forward's index work alone (voxels and kernel maps, no convolutions)")
     parser.add_argument("--passes", type=int, default=40, help="passes of each engine (default %(default)s)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
+    if args.train and args.maps:
+        parser.error("--maps times the index work of a forward; it has no backward")
     if not HEADLINE_SCAN.exists():
         print(f"skipped: the KITTI scan is not at {HEADLINE_SCAN.relative_to(HEADLINE_SCAN.parents[3])}")
         return 0
@@ -103,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
 
         def run(name):
             with modes[name]():
+                if args.maps:
+                    return index_pass(engines[name], points, args.voxel_size)
                 return one_pass(engines[name], nets[name], points, args.voxel_size, args.train)
 
         outs = {name: run(name) for name in engines}
@@ -118,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     ratios = np.array(times["current"]) / np.array(times["ref"])
     report = {
         "benchmark": "engine_ab", "ref_revision": args.ref, "threads": args.threads, "voxel_size_m": args.voxel_size,
-        "pass": "forward+backward" if args.train else "forward", "passes": args.passes, "same_output": same,
+        "pass": "index" if args.maps else "forward+backward" if args.train else "forward", "passes": args.passes, "same_output": same,
         "max_abs_diff": diff, "output_max_abs": scale,
         **{name: {"median_ms": statistics.median(t), "p10_ms": float(np.percentile(t, 10)), "min_ms": min(t)}
            for name, t in times.items()},

@@ -119,18 +119,19 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
 }
 
 // The hits of one run of `len` consecutive deltas from walk position pr (see neighbour_rows),
-// appended branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count. Inlined,
-// so that a literal length unrolls it.
-__attribute__((always_inline)) inline int64_t append_run(const int64_t* keys, int64_t n, int64_t pr, int64_t q,
-                                                         int32_t j0, int64_t len, int32_t* dst, int64_t e) {
+// appended branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count. The keys
+// from pr on are unique, sorted and >= q, so slot pr + t holds key q + m for some m >= t: slot t
+// is a hit exactly when its distance d = keys[pr + t] - q is below len, at offset j0 + d, and the
+// hits come in ascending offsets. Unsigned, so the sentinels' distances stay huge. Inlined, so
+// that a literal length unrolls it.
+__attribute__((always_inline)) inline int64_t append_run(const int64_t* keys, int64_t pr, int64_t q, int32_t j0,
+                                                         int64_t len, int32_t* dst, int64_t e) {
 #pragma GCC unroll 8
-  for (int64_t m = 0; m < len; ++m) {
-    int64_t hit = n;
-#pragma GCC unroll 8
-    for (int64_t t = 0; t <= m; ++t) hit = keys[pr + t] == q + m ? pr + t : hit;
-    dst[2 * e] = j0 + static_cast<int32_t>(m);
-    dst[2 * e + 1] = static_cast<int32_t>(hit);
-    e += hit < n;
+  for (int64_t t = 0; t < len; ++t) {
+    const uint64_t d = static_cast<uint64_t>(keys[pr + t]) - static_cast<uint64_t>(q);
+    dst[2 * e] = j0 + static_cast<int32_t>(d);
+    dst[2 * e + 1] = static_cast<int32_t>(pr + t);
+    e += d < static_cast<uint64_t>(len);
   }
   return e;
 }
@@ -190,9 +191,9 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
         p[r] = pr;
         const int32_t j0 = static_cast<int32_t>(run_first[r]);
         switch (run_len[r]) {  // the common lengths unrolled
-          case 1: e = append_run(keys, n, pr, q, j0, 1, dst, e); break;
-          case 3: e = append_run(keys, n, pr, q, j0, 3, dst, e); break;
-          default: e = append_run(keys, n, pr, q, j0, run_len[r], dst, e);
+          case 1: e = append_run(keys, pr, q, j0, 1, dst, e); break;
+          case 3: e = append_run(keys, pr, q, j0, 3, dst, e); break;
+          default: e = append_run(keys, pr, q, j0, run_len[r], dst, e);
         }
       }
       ptr[i + 1] = e - start;
