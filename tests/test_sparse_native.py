@@ -107,6 +107,15 @@ def test_mirrored_lists_are_the_transpose():
     assert torch.equal(native.rows_table((ptr, pairs), 27, kmap.n_in), transpose_table(table, kmap.n_in))
 
 
+def test_packed_keys_equal_the_torch_path_and_say_whether_they_ascend():
+    c = sites(30000, 6)  # sorted and unique
+    for grid, ascending in ((c, True), (c.flip(0), False), (torch.cat([c, c[-1:]]), False), (c[:1], True)):
+        packer = CoordPacker.of(grid)
+        for dtype in (torch.int32, torch.int64):
+            keys, up = native.pack_keys(grid, packer.lo, packer.place, dtype)
+            assert up == ascending and torch.equal(keys, packer.pack(grid).to(dtype))
+
+
 def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
     g = torch.Generator().manual_seed(3)
     points = torch.cat([torch.randn(60000, 3, generator=g) * 20, torch.rand(60000, 1, generator=g)], 1)
@@ -116,13 +125,19 @@ def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
     assert all(torch.equal(a, b) for a, b in zip(got, want))
     with pytest.raises(ValueError, match="too far"):
         voxelize(torch.tensor([[3e8, 0.0, 0.0]]), 0.2)
+    for bad in (points[:, :4].clone(), torch.cat([points, points[:, :1]], 1)):  # 4 and 5 columns
+        bad[1000, -1] = float("inf")  # a feature, not a coordinate
+        with pytest.raises(ValueError, match="NaN or inf"):
+            voxelize(bad, 0.2)
+    # sorted and shuffled sites, factors with and without a shift; dense sites fill whole blocks
     c = sites(30000, 4)
-    packer = CoordPacker.of(c)
-    for factor in (2, 3):
-        got = coarse_keys(c, packer, factor)
-        with native.torch_ops_only():
-            want = coarse_keys(c, packer, factor)
-        assert all(torch.equal(a, b) for a, b in zip(got[1:], want[1:]))
+    for grid in (c, c[torch.randperm(len(c), generator=g)], sites(30000, 5, extent=8)):
+        packer = CoordPacker.of(grid)
+        for factor in (2, 3, 4):
+            got = coarse_keys(grid, packer, factor)
+            with native.torch_ops_only():
+                want = coarse_keys(grid, packer, factor)
+            assert all(torch.equal(a, b) for a, b in zip(got[1:], want[1:]))
 
 
 def test_convs_and_gradients_equal_the_torch_path():

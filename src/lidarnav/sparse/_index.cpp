@@ -466,6 +466,20 @@ void weight_grad_tile(const float* x, int64_t cin, const float* grad, int64_t co
   }
 }
 
+// keys[i] = sum over a of (coords[i, a] - lo[a]) * place[a] for sites [n, 4] (CoordPacker.pack);
+// returns whether the keys strictly ascend (sorted and unique).
+template <typename K>
+int64_t pack_keys(const int32_t* coords, int64_t n, const int64_t* lo, const int64_t* place, K* keys) {
+  bool ascending = true;
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t key = 0;
+    for (int a = 0; a < 4; ++a) key += (coords[4 * i + a] - lo[a]) * place[a];
+    keys[i] = static_cast<K>(key);
+    ascending &= i == 0 || keys[i] > keys[i - 1];
+  }
+  return ascending;
+}
+
 }  // namespace
 
 extern "C" {
@@ -475,6 +489,13 @@ int64_t ln_unique_inverse_i32(const int32_t* keys, int64_t n, int32_t* uniq, int
 }
 int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int64_t* inverse, int64_t threads) {
   return unique_inverse(keys, n, uniq, inverse, static_cast<int>(threads));
+}
+
+int64_t ln_pack_keys_i32(const int32_t* coords, int64_t n, const int64_t* lo, const int64_t* place, int32_t* keys) {
+  return pack_keys(coords, n, lo, place, keys);
+}
+int64_t ln_pack_keys_i64(const int32_t* coords, int64_t n, const int64_t* lo, const int64_t* place, int64_t* keys) {
+  return pack_keys(coords, n, lo, place, keys);
 }
 
 int64_t ln_neighbour_rows_i32(const int32_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
@@ -589,7 +610,8 @@ void ln_list_conv(const float* x, int64_t cin, const int64_t* ptr, const int32_t
 // Voxels of points [n, c] (x, y, z first) at `voxel_size`: coords [m, 3] = unique floor(xyz / size)
 // in lexicographic order, feats [m, c] the mean of each voxel's points (summed in point order,
 // as a serial index_add would), inverse [n] the voxel of every point; the outputs have room for
-// m = n. Returns m, or -1 if a voxel coordinate reaches 2^30 (int32 keys and coords stay exact).
+// m = n. Returns m, or -1 if a voxel coordinate reaches 2^30 (int32 keys and coords stay exact) or
+// a value is not finite (the caller's checks then say which).
 int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size, int32_t* coords, float* feats,
                     int64_t* inverse, int64_t threads) {
   const int t = static_cast<int>(std::max<int64_t>(1, threads));
@@ -610,8 +632,10 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
       if (c == 4) {
         const v4 d = *reinterpret_cast<const v4u*>(points + 4 * i) / size;
         for (int a = 0; a < 3; ++a) q[a] = d[a];
+        far |= !(std::fabs(d[3]) <= std::numeric_limits<float>::max());
       } else {
         for (int a = 0; a < 3; ++a) q[a] = points[i * c + a] / voxel_size;
+        for (int64_t a = 3; a < c; ++a) far |= !(std::fabs(points[i * c + a]) <= std::numeric_limits<float>::max());
       }
       for (int a = 0; a < 3; ++a) {
         const float g = std::floor(q[a]);

@@ -123,11 +123,13 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     if n == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=points.device)
         return torch.zeros(0, 3, dtype=torch.int32, device=points.device), points.new_zeros(0, c), empty
+    if native.available(points) and points.dtype == torch.float32:
+        voxels = native.voxelize(points, voxel_size)
+        if voxels is not None:
+            return voxels  # else a value is not finite or too far out: the checks below say which
     # a column sum is finite exactly when every entry is (barring float overflow, checked exactly)
     if not bool(torch.isfinite(points.sum(0)).all()) and not bool(torch.isfinite(points).all()):
         raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
-    if native.available(points) and points.dtype == torch.float32:
-        return native.voxelize(points, voxel_size)
     grid = torch.floor(points[:, :3] / voxel_size)
     # column by column: a reduction over dim 0 of the narrow [N, 3] is twice as slow
     lo, hi = zip(*(torch.aminmax(grid[:, i]) for i in range(3)))

@@ -97,6 +97,8 @@ def _library() -> ctypes.CDLL | None:
         ("ln_child_lists", [ptr, ptr, i64, i64, ptr, ptr], None),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr, i64], i64),
+        ("ln_pack_keys_i32", [ptr, i64, ptr, ptr, ptr], i64),
+        ("ln_pack_keys_i64", [ptr, i64, ptr, ptr, ptr], i64),
         ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
         ("ln_neighbour_rows_i64", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
         ("ln_rows_table", [ptr, ptr, i64, i64, i64, ptr], None),
@@ -180,10 +182,10 @@ def filter_points(points: torch.Tensor, min_range: float) -> torch.Tensor:
     return out[:m].clone()
 
 
-def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Native only (coords.voxelize has the torch path and the checks): finite float32 points
-    [N, C] -> (coords int32 [M, 3], mean feats [M, C], inverse int64 [N]), the same as the torch
-    path, bit for bit."""
+def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """Native only (coords.voxelize has the torch path and the checks): float32 points [N, C] ->
+    (coords int32 [M, 3], mean feats [M, C], inverse int64 [N]), the same as the torch path, bit
+    for bit; None when a value is not finite or a voxel lies too far out for int32 coords."""
     points = _contiguous(points)
     n, c = points.shape
     coords = torch.empty(n, 3, dtype=torch.int32)
@@ -192,7 +194,7 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     m = _library().ln_voxelize(_p(points), n, c, voxel_size, _p(coords), _p(feats), _p(inverse),
                                torch.get_num_threads())
     if m < 0:
-        raise ValueError("points too far from the origin for int32 voxel coordinates")
+        return None
     return coords[:m].clone(), feats[:m].clone(), inverse
 
 
@@ -222,6 +224,18 @@ def child_lists(parent: torch.Tensor, codes: torch.Tensor, n_coarse: int, slots:
     pairs = torch.empty(parent.numel(), 2, dtype=torch.int32)
     _library().ln_child_lists(_p(parent), _p(codes), parent.numel(), n_coarse, _p(ptr), _p(pairs))
     return ptr, pairs
+
+
+def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torch.dtype
+              ) -> tuple[torch.Tensor, bool]:
+    """Native only (CoordPacker.pack has the torch path): the keys of sites [N, 4],
+    sum((coords - lo) * place) as `dtype` (int32 or int64), and whether they strictly ascend."""
+    coords = _contiguous(coords, torch.int32)
+    keys = torch.empty(coords.shape[0], dtype=dtype)
+    lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
+    ascending = getattr(_library(), f"ln_pack_keys_{_SUFFIX[dtype]}")(_p(coords), coords.shape[0], _p(lo_t),
+                                                                      _p(place_t), _p(keys))
+    return keys, bool(ascending)
 
 
 def neighbour_rows(keys: torch.Tensor, deltas: list[int]) -> tuple[torch.Tensor, torch.Tensor]:

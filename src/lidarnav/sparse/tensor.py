@@ -39,9 +39,13 @@ class MapCache:
         if entry is None:
             coords = self.coords(stride)
             packer = CoordPacker.of(coords)
-            keys = packer.pack(coords)
+            if native.available(coords):
+                keys, ascending = native.pack_keys(coords, packer.lo, packer.place, packer.dtype)
+            else:
+                keys = packer.pack(coords)
+                ascending = keys.numel() <= 1 or bool((keys[1:] > keys[:-1]).all())
             order = None
-            if keys.numel() > 1 and not bool((keys[1:] > keys[:-1]).all()):
+            if not ascending:
                 keys, order = torch.sort(keys)
                 if bool((keys[1:] == keys[:-1]).any()):
                     raise ValueError("coords contain duplicate sites; voxelize or merge them first")
@@ -180,10 +184,12 @@ class SparseTensor:
             raise ValueError(f"stride must be a positive int, got {stride!r}")
         coords = coords.to(torch.int32)
         n = coords.shape[0]
-        if n and int(coords[:, 0].min()) < 0:
-            raise ValueError("batch indices in coords[:, 0] must be >= 0")
+        if n:
+            first, last = (int(v) for v in torch.aminmax(coords[:, 0]))
+            if first < 0:
+                raise ValueError("batch indices in coords[:, 0] must be >= 0")
         if batch_size is None:
-            batch_size = int(coords[:, 0].max()) + 1 if n else 1
+            batch_size = last + 1 if n else 1
         self.feats = feats
         self.coords = coords
         self.stride = stride
