@@ -43,6 +43,28 @@ def test_collate_and_pooling_with_an_empty_item():
     torch.testing.assert_close(global_max_pool(x), torch.tensor([[3.0, 4.0], [0.0, 0.0], [6.0, 8.0]]))
 
 
+def test_pooling_a_single_item_equals_pooling_it_in_a_batch():
+    """Batch size 1 reduces directly; values and gradients are the batched scatter's, but for a
+    max tied across all sites (a channel of ReLU zeros), whose gradient is split evenly (summing
+    to 1; the scatter's sums to n / (n - 1))."""
+    g = torch.Generator().manual_seed(0)
+    c = torch.randint(0, 50, (300, 3), generator=g, dtype=torch.int32).unique(dim=0)
+    f = torch.relu(torch.randn(len(c), 4, generator=g))
+    f[:, 3] = 0.0  # a channel of ties
+    for pool in (global_avg_pool, global_max_pool):
+        one = f.clone().requires_grad_()
+        both = f.clone().requires_grad_()
+        out_one = pool(sparse_collate([c], [one]))
+        out_both = pool(sparse_collate([c, c[:5]], [both, torch.ones(5, 4)]))
+        torch.testing.assert_close(out_one, out_both[:1])
+        out_one.sum().backward()
+        out_both[0].sum().backward()
+        torch.testing.assert_close(one.grad[:, :3], both.grad[:, :3])
+        torch.testing.assert_close(one.grad[:, 3], torch.full((len(c),), 1.0 / len(c)))
+    empty = sparse_collate([torch.zeros(0, 3, dtype=torch.int32)], [torch.zeros(0, 4)])
+    assert global_avg_pool(empty).tolist() == global_max_pool(empty).tolist() == [[0.0] * 4]
+
+
 def test_pointwise_layers_and_empty_tensor():
     coords = torch.zeros(6, 4, dtype=torch.int32)
     coords[:, 1] = torch.arange(6)

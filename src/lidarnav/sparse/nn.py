@@ -81,6 +81,8 @@ def _batch_index(x: SparseTensor) -> torch.Tensor:
 
 def global_avg_pool(x: SparseTensor) -> torch.Tensor:
     """[batch_size, C] mean over each item's sites; zeros for an item with none."""
+    if x.batch_size == 1:  # one plain reduction: a scatter into one row is 50x slower on CPU
+        return x.feats.mean(0, keepdim=True) if len(x) else x.feats.new_zeros(1, x.feats.shape[1])
     idx = _batch_index(x)
     total = x.feats.new_zeros(x.batch_size, x.feats.shape[1]).index_add_(0, idx, x.feats)
     count = torch.bincount(idx, minlength=x.batch_size).clamp_(min=1).to(x.feats.dtype)
@@ -89,6 +91,8 @@ def global_avg_pool(x: SparseTensor) -> torch.Tensor:
 
 def global_max_pool(x: SparseTensor) -> torch.Tensor:
     """[batch_size, C] max over each item's sites; zeros for an item with none."""
+    if x.batch_size == 1:
+        return x.feats.amax(0, keepdim=True) if len(x) else x.feats.new_zeros(1, x.feats.shape[1])
     idx = _batch_index(x)[:, None].expand_as(x.feats)
     out = x.feats.new_zeros(x.batch_size, x.feats.shape[1])
     return out.scatter_reduce(0, idx, x.feats, reduce="amax", include_self=False)
