@@ -3,7 +3,9 @@
 The Fast-LiDARNet-shaped stack (stem, four residual blocks 16-16-32-64 of two SubMConv3d, a
 stride-2 conv after each) at 0.2 m voxels with points under 3 m dropped: voxel counts per level,
 kernel-map and conv time per layer, the whole forward (voxelization and kernel maps included) and
-forward + backward; the same stack in spconv side by side when it is installed. Writes JSON.
+forward + backward, and forward passes split into voxelization, kernel maps and convolutions (the
+kernel maps' share is the median of the passes' own shares); the same stack in spconv side by side
+when it is installed. Writes JSON.
 
     python benchmarks/sparse.py --json bench-results/sparse.json
 """
@@ -127,6 +129,31 @@ def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> 
     return rows, convs
 
 
+def split_forward(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> dict:
+    """Forward passes timed in three back-to-back parts: voxelize, build every kernel map (what
+    the layers would otherwise build on first use), run the layers. The kernel-map share is the
+    median over the passes of each pass's own share, which load changes between separately timed
+    medians do not skew."""
+    parts: dict[str, list[float]] = {"voxelize": [], "kernel_maps": [], "convs": [], "share": []}
+    with torch.no_grad():
+        for i in range(repeats + 1):
+            t0 = time.perf_counter()
+            x = to_input(points)
+            t1 = time.perf_counter()
+            build_maps(x)
+            t2 = time.perf_counter()
+            net(x)
+            t3 = time.perf_counter()
+            if i:  # the first pass warms up
+                for key, a, b in (("voxelize", t0, t1), ("kernel_maps", t1, t2), ("convs", t2, t3)):
+                    parts[key].append((b - a) * 1e3)
+                parts["share"].append((t2 - t1) / (t3 - t0))
+    out = {key: {"median_ms": statistics.median(v), "min_ms": min(v)} for key, v in parts.items() if key != "share"}
+    out["kernel_map_share_median"] = statistics.median(parts["share"])
+    out["runs"] = repeats
+    return out
+
+
 def engine_figures(points: torch.Tensor, repeats: int) -> dict:
     torch.manual_seed(0)
     net = FastLiDARNetBackbone(in_channels=4)
@@ -149,7 +176,9 @@ def engine_figures(points: torch.Tensor, repeats: int) -> dict:
         figures["forward"] = timed(lambda: net(to_input(points)), repeats)
     net.train()
     figures["forward_backward"] = timed(lambda: net(to_input(points)).sum().backward(), repeats)
-    figures["kernel_map_share_of_forward"] = figures["kernel_maps"]["median_ms"] / figures["forward"]["median_ms"]
+    net.eval()
+    figures["forward_split"] = split_forward(net, points, repeats)
+    figures["kernel_map_share_of_forward"] = figures["forward_split"]["kernel_map_share_median"]
     return figures
 
 
@@ -240,7 +269,9 @@ def main(argv: list[str] | None = None) -> int:
     for key in ("voxelize", "kernel_maps", "convs_warm_maps", "forward", "forward_backward"):
         print(f"  {key:<18} median {d[key]['median_ms']:7.1f} ms   min {d[key]['min_ms']:7.1f} ms"
               + (f"   | median {peer[key]['median_ms']:7.1f} ms" if peer else ""))
-    print(f"  kernel maps are {100 * d['kernel_map_share_of_forward']:.0f}% of the forward"
+    split = d["forward_split"]
+    print("  forward in parts: " + ", ".join(f"{k} {split[k]['median_ms']:.1f} ms" for k in ("voxelize", "kernel_maps", "convs")))
+    print(f"  kernel maps are {100 * d['kernel_map_share_of_forward']:.0f}% of the forward (median over passes)"
           + (f" | {100 * peer['kernel_map_share_of_forward']:.0f}%" if peer else ""))
     for c in convs:
         print(f"    {c['layer']:<14} {c['sites_in']:>6} -> {c['sites_out']:>6} sites  {c['macs'] / 1e6:7.1f} MMAC  {c['ms']:6.2f} ms")
