@@ -56,6 +56,8 @@ def test_probe_gains_match_a_policy_whose_answer_is_known(wall_world):
     spots = [(0.0, 0.0, 0.0), (40.0, 0.0, 0.0)]
     centring = probe(_runtime(0.02, 0.0), world, lidar, spots)
     assert centring.centring_gain == pytest.approx(-0.02, rel=0.02)
+    # a shifted scan moves the wall as a real offset does
+    assert centring.shifted_centring_gain == pytest.approx(-0.02, rel=0.02)
     heading = probe(_runtime(0.0, 0.3), world, lidar, spots)
     assert heading.heading_gain == pytest.approx(-0.3, rel=0.02)
     assert heading.x0_yaw.shape == (2, 5) and np.all(np.diff(heading.x0_yaw, axis=1) < 0)

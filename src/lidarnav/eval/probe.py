@@ -9,6 +9,11 @@ lookahead L has -2 / L^2 and -2 / L (the simulator's expert at 10 m/s: about -0.
 
 A navigation policy gets the route map rendered at the true pose (a diagnostic of the response,
 not a drive: driving uses the noisy GPS).
+
+Beside the real offsets, the probe also shifts the centre pose's scan sideways, as the training's
+shift augmentation does (`max_shift_m`): a shifted scan keeps the sensor-centred pattern of the
+rings and shadows where a real offset would move it, so a policy that answers shifted scans more
+strongly than real offsets has learnt to read the augmentation, not the lane.
 """
 
 from __future__ import annotations
@@ -34,12 +39,14 @@ DEFAULT_YAWS_DEG = (-10.0, -5.0, 0.0, 5.0, 10.0)
 
 @dataclass
 class ProbeResult:
-    """x_0 at each spot: [spots, offsets] on the lane heading, [spots, yaws] on the lane centre."""
+    """x_0 at each spot: [spots, offsets] on the lane heading, [spots, yaws] on the lane centre,
+    [spots, offsets] for the centre scan shifted as if by each offset."""
 
     offsets: np.ndarray  # m, left +
     yaws: np.ndarray  # rad, CCW +
     x0_offset: np.ndarray
     x0_yaw: np.ndarray
+    x0_shifted: np.ndarray
 
     @staticmethod
     def _slope(u: np.ndarray, x0: np.ndarray) -> float:
@@ -51,6 +58,11 @@ class ProbeResult:
         return self._slope(self.offsets, self.x0_offset)
 
     @property
+    def shifted_centring_gain(self) -> float:
+        """d x_0 / d offset for shifted scans (the shift augmentation's view of an offset)."""
+        return self._slope(self.offsets, self.x0_shifted)
+
+    @property
     def heading_gain(self) -> float:
         """d x_0 / d yaw, 1/m per rad (negative: turns back to the lane heading)."""
         return self._slope(self.yaws, self.x0_yaw)
@@ -58,7 +70,8 @@ class ProbeResult:
     def to_json(self) -> dict:
         return {"offsets_m": self.offsets.tolist(), "yaws_rad": self.yaws.tolist(),
                 "x0_offset": self.x0_offset.tolist(), "x0_yaw": self.x0_yaw.tolist(),
-                "centring_gain": self.centring_gain, "heading_gain": self.heading_gain}
+                "x0_shifted": self.x0_shifted.tolist(), "centring_gain": self.centring_gain,
+                "heading_gain": self.heading_gain, "shifted_centring_gain": self.shifted_centring_gain}
 
 
 def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, float]],
@@ -72,7 +85,8 @@ def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, fl
     offsets, yaws = np.asarray(offsets, float), np.asarray(yaws, float)
     rng = np.random.default_rng(seed)
 
-    def x0(x: float, y: float, heading: float, offset: float, yaw: float) -> float:
+    def x0(x: float, y: float, heading: float, offset: float, yaw: float, shift: float = 0.0) -> float:
+        """x_0 at the pose, or (shift != 0) at the centre with the scan moved right by `shift`."""
         # (car_x, car_y) is the rear axle, as in the closed loop
         car_x, car_y = x - offset * math.sin(heading), y + offset * math.cos(heading)
         pose = world.sensor_pose(car_x, car_y, heading + yaw, wheelbase)
@@ -80,13 +94,16 @@ def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, fl
         if runtime.uses_map:
             lat, lon = projection.to_latlon(np.array([car_x]), np.array([car_y]))
             gps = GpsFix(float(lat[0]), float(lon[0]), heading + yaw)
+        scan = lidar.scan(pose, rng)
+        scan[:, 1] -= shift  # as data.augment shifts a sample (the car `shift` m further left)
         runtime.reset()
-        runtime.step(lidar.scan(pose, rng), Odometry(0.0, 0.0, 0.0), gps, route)
+        runtime.step(scan, Odometry(0.0, 0.0, 0.0), gps, route)
         return float(runtime.last.prediction[0])
 
     x0_offset = np.array([[x0(*spot, d, 0.0) for d in offsets] for spot in spots])
     x0_yaw = np.array([[x0(*spot, 0.0, a) for a in yaws] for spot in spots])
-    return ProbeResult(offsets, yaws, x0_offset, x0_yaw)
+    x0_shifted = np.array([[x0(*spot, 0.0, 0.0, d) for d in offsets] for spot in spots])
+    return ProbeResult(offsets, yaws, x0_offset, x0_yaw, x0_shifted)
 
 
 def straight_spots(town, count: int, seed: int = 0, ahead: float = 40.0) -> list:
@@ -110,13 +127,15 @@ def _run(args: argparse.Namespace) -> int:
         for path, spot in straight_spots(town, args.spots, args.seed):
             results.append(probe(runtime, town.world, town.lidar, [spot], args.offsets, np.radians(args.yaws),
                                  args.seed, town.route_mapper(path), town.network.projection))
-    merged = ProbeResult(results[0].offsets, results[0].yaws, np.concatenate([r.x0_offset for r in results]),
-                         np.concatenate([r.x0_yaw for r in results]))
+    merged = ProbeResult(results[0].offsets, results[0].yaws, *(np.concatenate([getattr(r, f) for r in results])
+                                                                  for f in ("x0_offset", "x0_yaw", "x0_shifted")))
     print(f"{Path(args.checkpoint).name} on {args.town}, {args.spots} straight spots:")
     print(f"  centring gain {merged.centring_gain:+.4f} 1/m per m    (x_0 by offset: "
           + ", ".join(f"{d:+g} m {v:+.4f}" for d, v in zip(merged.offsets, merged.x0_offset.mean(0))) + ")")
     print(f"  heading gain  {merged.heading_gain:+.4f} 1/m per rad  (x_0 by yaw: "
           + ", ".join(f"{math.degrees(a):+g} deg {v:+.4f}" for a, v in zip(merged.yaws, merged.x0_yaw.mean(0))) + ")")
+    print(f"  shifted scans {merged.shifted_centring_gain:+.4f} 1/m per m    (the centre scan shifted as the shift "
+          "augmentation does; far from the centring gain: the policy reads the augmentation)")
     if args.json:
         write_json(Path(args.json), {"checkpoint": str(args.checkpoint), "town": args.town, **merged.to_json()})
     return 0
