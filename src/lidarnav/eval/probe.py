@@ -135,7 +135,7 @@ def _run(args: argparse.Namespace) -> int:
     print(f"  heading gain  {merged.heading_gain:+.4f} 1/m per rad  (x_0 by yaw: "
           + ", ".join(f"{math.degrees(a):+g} deg {v:+.4f}" for a, v in zip(merged.yaws, merged.x0_yaw.mean(0))) + ")")
     print(f"  shifted scans {merged.shifted_centring_gain:+.4f} 1/m per m    (the centre scan shifted as the shift "
-          "augmentation does; far from the centring gain: the policy reads the augmentation)")
+          "augmentation does; far stronger than the centring gain: the policy reads the augmentation)")
     if args.json:
         write_json(Path(args.json), {"checkpoint": str(args.checkpoint), "town": args.town, **merged.to_json()})
     return 0
