@@ -127,8 +127,8 @@ def _run(args: argparse.Namespace) -> int:
         for path, spot in straight_spots(town, args.spots, args.seed):
             results.append(probe(runtime, town.world, town.lidar, [spot], args.offsets, np.radians(args.yaws),
                                  args.seed, town.route_mapper(path), town.network.projection))
-    merged = ProbeResult(results[0].offsets, results[0].yaws, *(np.concatenate([getattr(r, f) for r in results])
-                                                                  for f in ("x0_offset", "x0_yaw", "x0_shifted")))
+    stacked = (np.concatenate([getattr(r, f) for r in results]) for f in ("x0_offset", "x0_yaw", "x0_shifted"))
+    merged = ProbeResult(results[0].offsets, results[0].yaws, *stacked)
     print(f"{Path(args.checkpoint).name} on {args.town}, {args.spots} straight spots:")
     print(f"  centring gain {merged.centring_gain:+.4f} 1/m per m    (x_0 by offset: "
           + ", ".join(f"{d:+g} m {v:+.4f}" for d, v in zip(merged.offsets, merged.x0_offset.mean(0))) + ")")

@@ -44,10 +44,10 @@ class TrainConfig(PlainConfig):
     rotation_aug is off. max_shift_m > 0 adds a lateral shift augmentation (not the paper's;
     data/augment.py). return_m: the distance within which the corrected labels of a rotated
     or shifted sample bring the car back to the centre line (the paper's 20 m; a shorter one
-    teaches stronger heading and centring gains). init: a policy checkpoint whose weights start the run (fine-tuning; its
-    policy must be the one the run trains). turn_share in (0, 1) makes that share of the
-    max_samples frames turn frames (junctions, about a quarter of a drive's frames; not the
-    paper's), each group evenly spaced; 0 keeps the drives' own mix.
+    teaches stronger heading and centring gains). init: a policy checkpoint whose weights start
+    the run (fine-tuning; its policy must be the one the run trains). turn_share in (0, 1) makes
+    that share of the max_samples frames turn frames (junctions, about a quarter of a drive's
+    frames; not the paper's), each group evenly spaced; 0 keeps the drives' own mix.
     """
 
     # the policy
