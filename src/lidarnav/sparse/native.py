@@ -153,6 +153,11 @@ def _p(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
+def _int64(values: list[int]) -> torch.Tensor:
+    """Python ints as the int64 array an entry point reads (bounds, place values, key shifts)."""
+    return torch.tensor(values, dtype=torch.int64)
+
+
 def _contiguous(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
     if dtype is not None and t.dtype != dtype:
         t = t.to(dtype)
@@ -209,7 +214,7 @@ def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]
     keys = torch.empty(n, dtype=torch.int64)
     inverse = torch.empty(n, dtype=torch.int64)
     codes = torch.empty(n, dtype=torch.int32)
-    lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
+    lo_t, place_t = _int64(lo), _int64(place)
     m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse),
                               _p(codes), torch.get_num_threads())
     return coarse[:m].clone(), keys[:m].clone(), inverse, codes
@@ -232,7 +237,7 @@ def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torc
     sum((coords - lo) * place) as `dtype` (int32 or int64), and whether they strictly ascend."""
     coords = _contiguous(coords, torch.int32)
     keys = torch.empty(coords.shape[0], dtype=dtype)
-    lo_t, place_t = torch.tensor(lo, dtype=torch.int64), torch.tensor(place, dtype=torch.int64)
+    lo_t, place_t = _int64(lo), _int64(place)
     ascending = getattr(_library(), f"ln_pack_keys_{_SUFFIX[dtype]}")(_p(coords), coords.shape[0], _p(lo_t),
                                                                       _p(place_t), _p(keys))
     return keys, bool(ascending)
@@ -247,7 +252,7 @@ def neighbour_rows(keys: torch.Tensor, deltas: list[int]) -> tuple[torch.Tensor,
     n, kv = keys.numel(), len(deltas)
     ptr = torch.empty(n + 1, dtype=torch.int64)
     pairs = torch.empty(n * kv, 2, dtype=torch.int32)  # room for every offset; only what is found is touched
-    shifts = torch.tensor(deltas, dtype=torch.int64)
+    shifts = _int64(deltas)
     total = getattr(_library(), f"ln_neighbour_rows_{_SUFFIX[keys.dtype]}")(
         _p(keys), n, _p(shifts), kv, _p(ptr), _p(pairs), torch.get_num_threads())
     return ptr, pairs[:total]
