@@ -173,3 +173,25 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     assert resumed["throughput"]["simulated_s"] < driven  # counts only what this call drove
     longer = [Scenario(sc.suite, sc.name, sc.town, sc.seed, sc.loop, distance_m=30.0) for sc in scenarios]
     assert commands.drive_jobs(longer, [], [], expert=True)[0].key(THIN) != jobs[0].key(THIN)  # not reused
+
+
+class GpsRecorder(Constant):
+    """Drives straight and keeps how far each GPS fix is from the car's true position."""
+
+    def begin(self, route, path):
+        self.route, self.errors = route, []
+
+    def control(self, frame):
+        fix = self.route.fixes(frame.gps.lat, frame.gps.lon)
+        self.errors.append(float(np.hypot(fix[0] - frame.truth.x, fix[1] - frame.truth.y)))
+        return 0.0
+
+
+def test_loop_config_sets_the_gps_error(town, path):
+    errors = {}
+    for sigma in (0.0, 8.0):
+        ctrl = GpsRecorder(0.0)
+        run_episode(town, path, ctrl, seed=1, config=LoopConfig(faults=None, gps_sigma=sigma), duration_s=3.0)
+        errors[sigma] = np.median(ctrl.errors)
+    # sigma 0 leaves the white jitter (0.3 m per axis); sigma 8 m adds the wandering error
+    assert errors[0.0] < 1.0 < errors[8.0]

@@ -31,7 +31,7 @@ from lidarnav.eval import metrics
 from lidarnav.sim.driver import DriverParams, ExpertDriver, LanePath
 from lidarnav.sim.faults import FaultConfig, FaultInjector
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
-from lidarnav.sim.sensors import CoarseGps, OxtsSensor, WheelOdometry
+from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor, WheelOdometry
 from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState
 from lidarnav.sim.world import World, build_world
 
@@ -124,7 +124,8 @@ class Town:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Safety-driver thresholds, failures, the car and the speed profile of the closed loop."""
+    """Safety-driver thresholds, failures, the car, the speed profile and the GPS error (m per
+    axis, sensors.CoarseGps) of the closed loop."""
 
     faults: FaultConfig | None = FaultConfig()
     max_offset: float = metrics.MAX_OFFSET
@@ -133,6 +134,7 @@ class LoopConfig:
     vehicle: VehicleParams = VehicleParams()
     speed: DriverParams = DriverParams()  # speed profile only (cruise, lateral-acceleration limit)
     map: MapConfig = MapConfig()
+    gps_sigma: float = GPS_SIGMA_M
 
 
 @dataclass
@@ -192,7 +194,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
     (x0, y0), yaw0 = path.at(start_s)
     start_speed = float(speed_driver.speed_profile[int(np.searchsorted(path.s, start_s))])
     car = Vehicle(params, x=float(x0), y=float(y0), yaw=yaw0 + rotation, speed=start_speed)
-    ins = OxtsSensor(town.network.projection, rng_imu, gps=CoarseGps(rng_gps))
+    ins = OxtsSensor(town.network.projection, rng_imu, gps=CoarseGps(rng_gps, sigma=config.gps_sigma))
     wheel = WheelOdometry(rng_wheel)
     faults = FaultInjector(config.faults, int(rng_fault.integers(2**31))) if config.faults else None
     controller.begin(town.route_mapper(path, config.map), path)

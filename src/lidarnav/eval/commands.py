@@ -17,7 +17,7 @@ import tempfile
 import time
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from lidarnav.data.osm import read_osm
 from lidarnav.files import write_json
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
+from lidarnav.sim.sensors import GPS_SIGMA_M
 
 FUSIONS = ("none", "uniform", "evidential")
 JOURNAL_SUFFIX = ".partial.jsonl"
@@ -46,7 +47,7 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
     rec = {
         "suite": sc.suite, "scenario": sc.name, "town": sc.town, "seed": sc.seed,
         "controller": ep.controller, "fusion": fusion,
-        "failures": failure_tag(sc.loop.faults),
+        "failures": failure_tag(sc.loop.faults), "gps_sigma_m": sc.loop.gps_sigma,
         "metrics": episode_metrics(ep), "wall_s": ep.wall_s,
         "interventions": [list(map(float, iv)) for iv in ep.interventions],
         "trace": {k: np.round(getattr(ep, k), 6).tolist()
@@ -244,7 +245,7 @@ def _drive(args: argparse.Namespace) -> int:
     for s in scenarios:  # recovery ignores the failure setting: run it once
         if s.name not in seen:
             seen.add(s.name)
-            unique.append(s)
+            unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
     jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route, args.skip_repeated_scans)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
@@ -309,6 +310,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--failure-kinds", nargs="+", choices=FAULT_KINDS, default=list(FAULT_KINDS), metavar="KIND",
                    help=f"the failures drawn from ({', '.join(FAULT_KINDS)}; default all)")
     p.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default %(default)s)")
+    p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
+                   help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.add_argument("--lane-m", type=float, default=500.0, help="metres per lane-stable run (default %(default)s)")
     p.add_argument("--azimuth-steps", type=int, default=LidarConfig.azimuth_steps,
                    help="LiDAR azimuth steps; keep the training drives' value (default %(default)s)")

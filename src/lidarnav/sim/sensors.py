@@ -20,6 +20,9 @@ from lidarnav.data.osm import LocalProjection
 from lidarnav.sim.vehicle import VehicleState
 
 GRAVITY = 9.81
+# Stationary 1-sigma error (m per axis) of the coarse GPS: a consumer GNSS receiver's few metres,
+# the map position noise the paper's augmentation models (N(0, 3 m)).
+GPS_SIGMA_M = 3.0
 
 
 class CoarseGps:
@@ -30,7 +33,7 @@ class CoarseGps:
     white `jitter` (m). sigma = jitter = 0 gives an exact fix.
     """
 
-    def __init__(self, rng: np.random.Generator, sigma: float = 10.0, tau: float = 60.0,
+    def __init__(self, rng: np.random.Generator, sigma: float = GPS_SIGMA_M, tau: float = 60.0,
                  max_error: float = 30.0, jitter: float = 0.3) -> None:
         if sigma < 0 or tau <= 0 or max_error < 0 or jitter < 0:
             raise ValueError("GPS noise parameters must be non-negative (tau positive)")

@@ -22,7 +22,7 @@ from lidarnav.data.drive import DriveWriter
 from lidarnav.data.osm import read_osm
 from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
-from lidarnav.sim.sensors import CoarseGps, OxtsSensor
+from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 from lidarnav.sim.world import build_world, plot_topdown
 
@@ -60,12 +60,13 @@ def _as_osm_xml(source: Path, target: Path) -> Path:
 def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int = 0,
                    lidar_config: LidarConfig = LidarConfig(),
                    driver_params: DriverParams = DriverParams(),
-                   progress: bool = True) -> SimulationSummary:
+                   gps_sigma: float = GPS_SIGMA_M, progress: bool = True) -> SimulationSummary:
     """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
 
     The drive ends early when the route does (a one-way trap in a real map); the summary says
     how far it went. `seed` fixes the world details, the route, the driver's steering disturbance
-    and all sensor noise: the same arguments give the same bits.
+    and all sensor noise: the same arguments give the same bits. `gps_sigma`: the logged GPS
+    fixes' error (m per axis, sensors.CoarseGps).
     """
     from tqdm import tqdm
 
@@ -95,7 +96,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     driver = ExpertDriver(path, rng_driver, driver_params)
     (x0, y0), yaw0 = path.at(0.0)
     car = Vehicle(params, x=float(x0), y=float(y0), yaw=yaw0)
-    ins = OxtsSensor(net.projection, rng_imu, gps=CoarseGps(rng_gps))
+    ins = OxtsSensor(net.projection, rng_imu, gps=CoarseGps(rng_gps, sigma=gps_sigma))
     counts: dict[str, int] = {}
     driven = []
     goal = min(1000.0 * km, path.length - driver_params.max_lookahead)
@@ -117,7 +118,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
 def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
-                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every))
+                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every),
+                       gps_sigma=args.gps_sigma)
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
@@ -136,4 +138,6 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swerve-every", type=float, default=DriverParams.swerve_every, metavar="M",
                    help="swerve off the lane centre about every M metres and recover, for recovery data "
                         "(the swerves are labelled junk; default %(default)s: never)")
+    p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
+                   help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.set_defaults(func=_run)
