@@ -125,3 +125,21 @@ def test_bad_input_raises():
         f.update(2.0, np.zeros(2), _nig_with_var([1.0, 1.0]))
     with pytest.raises(ValueError):
         EvidentialFusion(2, mode="median")
+
+
+def test_ahead_fuses_the_predictions_for_the_place_further_on():
+    # at metre 1, one metre ahead is metre 2: X(2) = {x_1(1), x_2(0)}; x_0(1) aims at metre 1
+    frames = [(0.0, [9.0, 9.0, 0.3], [1.0, 1.0, 4.0]), (1.0, [9.0, 0.1, 9.0], [1.0, 1.0, 1.0])]
+
+    def fused(mode, ahead):
+        fusion = EvidentialFusion(K, mode=mode)
+        for d, x, var in frames:
+            out = fusion.update(d, np.asarray(x), _nig_with_var(var), ahead=ahead)
+        return out
+
+    assert fused("none", 1.0).control == 0.1 and fused("none", 0.0).control == 9.0
+    assert fused("uniform", 1.0).control == pytest.approx(0.2) and fused("uniform", 1.0).n == 2
+    assert fused("evidential", 1.0).control == pytest.approx((0.1 * 1.0 + 0.3 * 0.25) / 1.25)
+    assert fused("none", 2.0).control == 9.0 and fused("none", 2.0).n == 1  # x_2(1) alone
+    with pytest.raises(ValueError, match="ahead"):
+        fused("none", 2.5)  # beyond the last lookahead

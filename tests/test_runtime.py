@@ -72,6 +72,17 @@ def test_uniform_and_none_modes():
     assert u == pytest.approx(np.mean([preds[4 - k][k] for k in range(K)]))
 
 
+def test_lead_commands_the_prediction_for_where_the_car_will_be():
+    rng = np.random.default_rng(2)
+    scan = _scan(rng)
+    rt = Runtime(StandIn(), fusion="none", prepare=PREP, lead_s=0.2)
+    assert rt.step(scan, Odometry(0.0, 10.0, 0.0)) == pytest.approx(rt.last.prediction[2])  # 2 m on
+    capped = Runtime(StandIn(), fusion="none", prepare=PREP, lead_s=5.0)
+    assert capped.step(scan, Odometry(0.0, 10.0, 0.0)) == pytest.approx(capped.last.prediction[K - 1])
+    with pytest.raises(ValueError, match="lead_s"):
+        Runtime(StandIn(), prepare=PREP, lead_s=-0.1)
+
+
 def test_blackout_and_reset():
     rng = np.random.default_rng(2)
     rt = Runtime(StandIn(), prepare=PREP)

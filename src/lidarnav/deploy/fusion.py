@@ -13,6 +13,10 @@ The paper's pseudo-code normalises the confidences lambda_j to sum to one and th
 weighted sum by the count |X(b)| once more; that is the weighted mean shrunk by 1 / |X(b)|, not a
 weighted mean, so we implement the weighted mean itself.
 
+With `ahead` > 0 (not the paper's) the control returned is that for the place `ahead` metres on,
+X(b + a) = {x_a(b), x_{a+1}(b - 1), ...} with a = `ahead` in bins: a steering actuator with a
+delay drives a command that much later, and the labels are the curvature the car drove.
+
 Var is the NIG's epistemic variance beta / (nu (alpha - 1)) (the paper's choice) or the
 Student-t predictive variance (option `variance`). Bins the car skips (more than one bin per
 frame) simply contribute nothing; after a reset (or at start-up) X(b) holds only what was
@@ -76,8 +80,9 @@ class EvidentialFusion:
         return math.floor(d / self.spacing + 0.5)
 
     def update(self, d: float, x: np.ndarray, nig: tuple[np.ndarray, ...] | None = None,
-               evidence: bool = True) -> Fused:
-        """Store this frame's predictions at distance d and return the fused control for d.
+               evidence: bool = True, ahead: float = 0.0) -> Fused:
+        """Store this frame's predictions at distance d and return the fused control for the place
+        `ahead` metres on (0: for d itself; at most the last lookahead).
 
         x: the K controls; nig: (gamma, nu, alpha, beta), each of K values, or None for a
         deterministic policy (then only "none" and "uniform" apply). evidence=False marks a
@@ -90,6 +95,8 @@ class EvidentialFusion:
             raise ValueError(f"expected {self.lookaheads} controls, got shape {x.shape}")
         if not np.isfinite(x).all() or not math.isfinite(d):
             raise ValueError("non-finite control or distance")
+        if not 0.0 <= ahead <= (self.lookaheads - 1) * self.spacing:
+            raise ValueError(f"ahead must be within the lookaheads, 0 to {(self.lookaheads - 1) * self.spacing} m, got {ahead}")
         if nig is None:
             if self.mode == "evidential":
                 raise ValueError("evidential fusion needs the NIG outputs")
@@ -112,7 +119,8 @@ class EvidentialFusion:
             self._store[b] = (x, var)  # the latest frame in a bin stands for it
         for old in [k for k in self._store if k <= b - self.lookaheads]:
             del self._store[old]
-        return self._fuse(b)
+        # bins beyond b hold nothing yet, so X(b + a) starts at x_a(b)
+        return self._fuse(self.bin_of(d + ahead))
 
     def candidates(self, b: int) -> tuple[np.ndarray, np.ndarray]:
         """X(b) and the variances of its members, ordered by lookahead k."""

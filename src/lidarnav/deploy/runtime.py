@@ -119,12 +119,18 @@ class Runtime:
     from the policy's config when it has one. skip_repeated=True (not the paper's) gives a scan
     identical to the previous one no weight in evidential fusion: a real scan never repeats to
     the bit, so it is a stalled driver re-sending its last message, whose prediction the variance
-    cannot flag (the network is as sure of it as of the original).
+    cannot flag (the network is as sure of it as of the original). lead_s > 0 (not the paper's)
+    commands the fused control for the place the car reaches lead_s seconds on, at the wheel
+    speed: the curvature labels are what the car drove, and the steering's latency and rate limit
+    drive a command that much later (fusion.EvidentialFusion, `ahead`; capped at the last lookahead).
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
-                 odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False) -> None:
+                 odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False,
+                 lead_s: float = 0.0) -> None:
+        if not lead_s >= 0:
+            raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
             policy, stored = load_policy(policy)
             prepare = prepare or stored
@@ -133,6 +139,7 @@ class Runtime:
         self.uses_map = bool(getattr(policy, "uses_map", False))
         self.show_route = show_route
         self.skip_repeated = skip_repeated
+        self.lead_s = lead_s
         self._last_scan: np.ndarray | None = None
         config = getattr(policy, "config", None)
         k = getattr(config, "k", prepare.labels.k)
@@ -196,7 +203,8 @@ class Runtime:
         if not np.isfinite(x).all():
             raise RuntimeError(f"the policy returned a non-finite control {x}")
         est = self.odometry.step(odometry.t, odometry.speed, odometry.yaw_rate)
-        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated)
+        ahead = min(self.lead_s * max(odometry.speed, 0.0), (self.fusion.lookaheads - 1) * self.fusion.spacing)
+        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead)
         variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
                              fused.variance, fused.n, progress, time.perf_counter() - start, repeated)

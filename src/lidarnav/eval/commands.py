@@ -90,6 +90,7 @@ class Job:
     fusion: str = "n/a"
     show_route: bool = True
     skip_repeated: bool = False  # Runtime's skip_repeated
+    lead_s: float = 0.0  # Runtime's lead_s
 
     def key(self, lidar: LidarConfig) -> str:
         """What identifies a finished job in a journal: the scenario with all its settings, the
@@ -100,15 +101,17 @@ class Job:
             return f"{self.scenario.name}@{settings} | expert"
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
-                f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else ""))
+                f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
+                + (f" | lead {self.lead_s:g} s" if self.lead_s else ""))
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
-               expert: bool, without_route: bool = False, skip_repeated: bool = False) -> list[Job]:
+               expert: bool, without_route: bool = False, skip_repeated: bool = False,
+               lead_s: float = 0.0) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map;
-    skip_repeated: the policies' runtimes give repeated scans no weight (Runtime).
+    skip_repeated, lead_s: the policies' runtimes' settings (Runtime).
     """
     controllers = []
     for ckpt in checkpoints:
@@ -117,9 +120,9 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [(str(ckpt), fusion, show, skip_repeated) for show in routes]
+            controllers += [(str(ckpt), fusion, show, skip_repeated, lead_s) for show in routes]
     if expert:
-        controllers.append((None, "n/a", True, False))
+        controllers.append((None, "n/a", True, False, 0.0))
     if not controllers:
         raise ValueError("nothing to drive: give --checkpoint and/or --expert")
     return [Job(sc, *c) for sc in scenarios for c in controllers]
@@ -140,8 +143,9 @@ class _Driver:
             self.policies[job.checkpoint] = load_policy(job.checkpoint)
         policy, prepare = self.policies[job.checkpoint]
         label = (f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
-                 f"{' (repeats skipped)' if job.skip_repeated else ''}")
-        runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated)
+                 f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}")
+        runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated,
+                          lead_s=job.lead_s)
         return PolicyController(runtime, label)
 
     def run(self, job: Job) -> list[dict]:
@@ -246,7 +250,8 @@ def _drive(args: argparse.Namespace) -> int:
         if s.name not in seen:
             seen.add(s.name)
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
-    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route, args.skip_repeated_scans)
+    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route, args.skip_repeated_scans,
+                      args.lead_s)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -302,6 +307,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--skip-repeated-scans", action="store_true",
                    help="give a scan identical to the previous one (a stalled driver) no weight in evidential "
                         "fusion (not the paper's)")
+    p.add_argument("--lead-s", type=float, default=0.0, metavar="S",
+                   help="command the control predicted for where the car will be S seconds on, the steering's "
+                        "delay (not the paper's; default %(default)s)")
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
