@@ -52,6 +52,14 @@ def test_same_seed_same_bits_and_cli(tmp_path):
     a = simulate_drive(3, tmp_path / "a", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
     b = simulate_drive(3, tmp_path / "b", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
     assert a.frames == b.frames and _digest(a.out) == _digest(b.out)
+    # the GPS error is its own noise stream: another sigma moves the fixes and nothing else
+    exact = simulate_drive(3, tmp_path / "exact", km=0.02, seed=2, lidar_config=SPARSE, gps_sigma=0.0, progress=False)
+    ox_a, ox_e = Drive(a.out).oxts, Drive(exact.out).oxts
+    net = read_osm(Drive(a.out).map_path)
+    moved = np.hypot(*(np.subtract(net.projection.to_xy(ox_a["lat"], ox_a["lon"]),
+                                   net.projection.to_xy(ox_e["lat"], ox_e["lon"]))))
+    assert np.median(moved) > 0.5 and np.array_equal(ox_a["wz"], ox_e["wz"])
+    assert np.array_equal(Drive(a.out).scan(5), Drive(exact.out).scan(5))
     with pytest.raises(ValueError):
         simulate_drive(3, tmp_path / "c", km=0.0)
     with pytest.raises(FileNotFoundError):
