@@ -227,3 +227,30 @@ def test_swerves_leave_the_lane_centre_and_recover_with_the_swerve_labelled_junk
     assert not junk[50:].all() and np.abs(lateral[~junk]).max() < params.junk_offset
     plain = _drive(path, seed=2)
     assert not any(c.maneuver == "junk" for c, _ in plain[50:])  # no swerves unless asked
+
+
+def test_swerves_in_turns_steer_late_or_tight_and_the_turn_is_still_made():
+    path = lane_path(_cross(), [1, 0, 3])  # a left turn
+    (j,) = path.junctions
+    for in_turns in (False, True):
+        params = DriverParams(swerve_every=6.0, swerve_margin=2.0, steer_noise_std=0.0, swerve_in_turns=in_turns)
+        log = _drive(path, seed=4, params=params)
+        pursuit = ExpertDriver(path, np.random.default_rng(0), DriverParams(steer_noise_std=0.0))
+        ratios, labels = [], []
+        for cmd, state in log:
+            if abs(cmd.s - j.s) < params.turn_before:
+                pursuit.s = cmd.s
+                aim = pursuit.act(state).curvature  # what plain pursuit steers from here
+                if abs(aim) > 0.03:
+                    ratios.append(cmd.curvature / aim)
+                    labels.append(cmd.maneuver)
+        ratios, labels = np.array(ratios), np.array(labels)
+        swerved = np.abs(ratios - 1.0) > 0.4
+        final = log[-1][1]
+        assert final.x == pytest.approx(WIDTH / 4, abs=1.0) and final.y > 90  # north-bound lane all the same
+        if not in_turns:
+            assert not swerved.any()  # swerves wait for the straight
+            continue
+        assert swerved.any() and (labels[swerved] == "junk").all()
+        assert ((ratios[swerved] <= 0.5 + 1e-9) | (ratios[swerved] >= 1.5 - 1e-9)).all()
+        assert "turn" in labels  # the recoveries inside the turn are turn frames

@@ -266,10 +266,14 @@ class DriverParams:
     # up to +-swerve_curvature for swerve_s, then steers back: the log holds recoveries from
     # offsets and headings that the gentle disturbance never reaches. The swerve itself and the
     # swerve_margin m before it (whose future labels contain it) are labelled junk.
+    # With swerve_in_turns, a swerve that falls in a turn steers the pursuit's curvature times a
+    # factor instead: U(0, 0.5) (turning late) or U(1.5, 2) (turning tight), so that the log also
+    # holds recoveries inside turns.
     swerve_every: float = 0.0
     swerve_curvature: float = 0.03
     swerve_s: float = 1.0
     swerve_margin: float = 12.0
+    swerve_in_turns: bool = False
     dt: float = 0.1
     turn_angle: float = math.radians(30.0)
     turn_before: float = 15.0
@@ -297,7 +301,7 @@ class ExpertDriver:
         self.steer_noise = 0.0
         self.s = 0.0
         self.speed_profile = self._speed_profile()
-        self._swerve_frames, self._swerve_kappa = 0, 0.0
+        self._swerve_frames, self._swerve_kappa, self._swerve_factor = 0, 0.0, None
         self._next_swerve = self._schedule_swerve(0.0)
         turn = np.zeros(len(path.s), dtype=bool)
         for j in path.junctions:
@@ -340,14 +344,17 @@ class ExpertDriver:
         fwd, left = c * dx + n * dy, -n * dx + c * dy
         kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6) + self.steer_noise
         if self._swerve_frames == 0 and self.s >= self._next_swerve:
-            if self._in_turn(self.s):  # not in a turn: wait for the next straight stretch
+            in_turn = self._in_turn(self.s)
+            if in_turn and not p.swerve_in_turns:  # wait for the next straight stretch
                 self._next_swerve = self.s + p.swerve_margin
             else:
                 self._swerve_frames = max(round(p.swerve_s / p.dt), 1)
                 self._swerve_kappa = p.swerve_curvature * self.rng.uniform(0.4, 1.0) * self.rng.choice((-1.0, 1.0))
+                self._swerve_factor = (self.rng.uniform(0.0, 0.5) if self.rng.random() < 0.5
+                                       else self.rng.uniform(1.5, 2.0)) if in_turn else None
         swerving = self._swerve_frames > 0
         if swerving:
-            kappa = self._swerve_kappa
+            kappa = self._swerve_kappa if self._swerve_factor is None else (kappa - self.steer_noise) * self._swerve_factor
             self._swerve_frames -= 1
             if self._swerve_frames == 0:
                 self._next_swerve = self._schedule_swerve(self.s)

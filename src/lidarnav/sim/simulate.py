@@ -118,7 +118,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
 def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
-                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every),
+                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every,
+                                                  swerve_in_turns=args.swerve_in_turns),
                        gps_sigma=args.gps_sigma)
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
@@ -138,6 +139,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swerve-every", type=float, default=DriverParams.swerve_every, metavar="M",
                    help="swerve off the lane centre about every M metres and recover, for recovery data "
                         "(the swerves are labelled junk; default %(default)s: never)")
+    p.add_argument("--swerve-in-turns", action="store_true",
+                   help="swerves also in turns: the turn steered too little or too tight for a moment, then recovered")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
                    help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.set_defaults(func=_run)
