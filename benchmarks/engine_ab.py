@@ -81,17 +81,23 @@ def one_pass(sp, net, points: torch.Tensor, voxel_size: float, train: bool) -> t
         return net(x).feats
 
 
-def index_pass(sp, points: torch.Tensor, voxel_size: float, levels: int = 4) -> torch.Tensor:
+def index_pass(sp, points: torch.Tensor, voxel_size: float, levels: int = 4) -> list[torch.Tensor]:
     """A forward's index work alone: voxels, and the row lists of every level's submanifold and
-    stride-2 maps (all of them, flattened, to compare the engines by)."""
+    stride-2 maps (all of them, to compare the engines by: see flat)."""
     coords, feats, _ = sp.voxelize(points, voxel_size)
     x = sp.sparse_collate([coords], [feats])
-    lists, stride = [coords.view(-1).long()], 1
+    lists, stride = [coords], 1
     for _ in range(levels):
         for kmap in (x.maps.submanifold(stride, 3, 1), x.maps.downsample(stride, 2, 2)[1]):
-            lists += [t.reshape(-1).long() for t in kmap.row_lists()]
+            lists += kmap.row_lists()
         stride *= 2
-    return torch.cat(lists)
+    return lists
+
+
+def flat(out: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
+    """A pass's output as one tensor: index_pass's, all of it in one int64 row (outside the timed
+    pass, as it costs more than the index work)."""
+    return torch.cat([t.reshape(-1).long() for t in out]) if isinstance(out, list) else out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -125,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
                     return index_pass(engines[name], points, args.voxel_size)
                 return one_pass(engines[name], nets[name], points, args.voxel_size, args.train)
 
-        outs = {name: run(name) for name in engines}
+        outs = {name: flat(run(name)) for name in engines}
         same = bool(torch.equal(outs["ref"], outs["current"]))
         diff = float((outs["ref"] - outs["current"]).abs().max()) if outs["ref"].numel() else 0.0
         scale = float(outs["ref"].abs().max()) if outs["ref"].numel() else 0.0
