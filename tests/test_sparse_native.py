@@ -15,7 +15,7 @@ import torch
 from lidarnav.sparse import SparseTensor, native, voxelize
 from lidarnav.sparse.conv import _conv_backward, _conv_forward
 from lidarnav.sparse.coords import CoordPacker, coarse_keys
-from lidarnav.sparse.kmap import neighbour_table, search_half, search_rows, transpose_table
+from lidarnav.sparse.kmap import child_table, neighbour_table, search_half, search_rows, transpose_table
 
 pytestmark = pytest.mark.skipif(not native.available(torch.zeros(0)),
                                 reason="native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
@@ -99,6 +99,22 @@ def test_row_lists_and_transposes_of_a_strided_map():
             assert torch.equal(out_rows, kmap.out_idx[i][order]) and torch.equal(in_rows, kmap.in_idx[i][order])
 
 
+def test_coarse_grid_beside_the_search_is_the_one_built_alone():
+    """A 3x3x3 map's search also coarsens its grid (MapCache.submanifold): the stride-2 grid and
+    the kernel-2 map's row lists are those built on their own, at any thread count."""
+    c = sites(20000, 8)
+    alone = SparseTensor(torch.zeros(len(c), 1), c).maps
+    coords, kmap = alone.downsample(1, 2, 2)
+    for threads in (1, 2):
+        beside = SparseTensor(torch.zeros(len(c), 1), c).maps
+        at_threads(threads, lambda: beside.submanifold(1, 3, 1))
+        assert ("parent", 1, 2) in beside._store
+        got_coords, got = beside.downsample(1, 2, 2)
+        assert torch.equal(got_coords, coords)
+        assert all(torch.equal(a, b) for a, b in zip(got.row_lists(), kmap.row_lists()))
+        assert torch.equal(beside._keys(2)[1], alone._keys(2)[1])
+
+
 def test_mirrored_lists_are_the_transpose():
     c = sites(20000, 9)
     kmap = SparseTensor(torch.zeros(len(c), 1), c).maps.submanifold(1, 3, 1)
@@ -137,7 +153,12 @@ def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
             got = coarse_keys(grid, packer, factor)
             with native.torch_ops_only():
                 want = coarse_keys(grid, packer, factor)
-            assert all(torch.equal(a, b) for a, b in zip(got[1:], want[1:]))
+            assert all(torch.equal(a, b) for a, b in zip(got[1:5], want[1:5]))
+            # the kernel = stride conv's row lists: those of its gather table (kmap.child_table)
+            _, keys, _, inverse, codes, lists = got
+            table = child_table(codes, inverse, len(keys), factor**3)[:len(keys)]
+            assert all(torch.equal(a, b) for a, b in zip(lists, native.row_lists(table, len(grid))))
+            assert want[5] is None
 
 
 def test_convs_and_gradients_equal_the_torch_path():

@@ -118,6 +118,76 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
   return m;
 }
 
+// One coarsening, run alone (ln_coarsen) or on one thread beside a neighbour search
+// (ln_neighbour_rows): the stride-`factor` grid over sites coords [n, 4] (batch, x, y, z). Results:
+// coarse [m, 4] the unique (b, floor(x / f), floor(y / f), floor(z / f)) in lexicographic order,
+// keys [m] their packed keys (sum of (coord - lo[d]) * place[d], the coarse CoordPacker's),
+// inverse [n] the coarse row of every site, codes [n] its place in its block (coords.block_codes),
+// and the row lists of the strided conv with kernel = stride (see ln_row_ptr): child_ptr [m + 1],
+// child_pairs [n, 2] coarse row u's (code, fine row), in code order; then m. Outputs have room for
+// m = n.
+struct Coarsening {
+  const int32_t* coords;
+  int64_t n, factor;
+  const int64_t* lo;
+  const int64_t* place;
+  int32_t* coarse;
+  int64_t* keys;
+  int64_t* inverse;
+  int32_t* codes;
+  int64_t* child_ptr;
+  int32_t* child_pairs;
+  int64_t m;
+};
+
+void coarsen(Coarsening& job, int threads) {
+  const int64_t n = job.n, factor = job.factor;
+  const int32_t* coords = job.coords;
+  // a power-of-two factor (every stride here) divides by an arithmetic shift: floor division, with
+  // no idiv per coordinate
+  const int shift = (factor & (factor - 1)) == 0 ? __builtin_ctzll(static_cast<uint64_t>(factor)) : -1;
+  auto floor_div = [factor, shift](int64_t v) {
+    return shift >= 0 ? v >> shift : v >= 0 ? v / factor : -((-v + factor - 1) / factor);
+  };
+  std::vector<int64_t> keys(n);
+  for (int64_t i = 0; i < n; ++i) {
+    int64_t key = (coords[4 * i] - job.lo[0]) * job.place[0];
+    int64_t code = 0;
+    for (int a = 1; a < 4; ++a) {
+      const int64_t q = floor_div(coords[4 * i + a]);
+      key += (q - job.lo[a]) * job.place[a];
+      code = code * factor + (coords[4 * i + a] - q * factor);
+    }
+    keys[i] = key;
+    job.codes[i] = static_cast<int32_t>(code);
+  }
+  std::vector<int32_t> order;
+  std::vector<int64_t> first;
+  const int64_t m = sorted_runs(keys.data(), n, order, first, threads);
+  // a coarse site's run holds its fine sites in row order (the sort is stable): its child list is
+  // the run sorted by code, by insertion (a block has at most factor^3 sites)
+  std::copy(first.begin(), first.end(), job.child_ptr);
+  for (int64_t u = 0; u < m; ++u) {
+    const int64_t i0 = order[first[u]];
+    job.keys[u] = keys[i0];
+    job.coarse[4 * u] = coords[4 * i0];
+    for (int a = 1; a < 4; ++a) job.coarse[4 * u + a] = static_cast<int32_t>(floor_div(coords[4 * i0 + a]));
+    int32_t* row = job.child_pairs + 2 * first[u];
+    for (int64_t e = 0; e < first[u + 1] - first[u]; ++e) {
+      const int32_t i = order[first[u] + e];
+      job.inverse[i] = u;
+      int64_t f = e;
+      for (; f > 0 && row[2 * (f - 1)] > job.codes[i]; --f) {
+        row[2 * f] = row[2 * (f - 1)];
+        row[2 * f + 1] = row[2 * (f - 1) + 1];
+      }
+      row[2 * f] = job.codes[i];
+      row[2 * f + 1] = i;
+    }
+  }
+  job.m = m;
+}
+
 // The hits of one run of `len` consecutive deltas from walk position pr (see neighbour_rows),
 // appended branch-free as (offset, row) pairs at dst[2 e ...]; returns the new count. The keys
 // from pr on are unique, sorted and >= q, so slot pr + t holds key q + m for some m >= t: slot t
@@ -147,12 +217,18 @@ __attribute__((always_inline)) inline int64_t append_run(const int64_t* keys, in
 // the slot checks and the appends are branch-free (the walk's branch is what costs on random
 // sites); `keys` gets kMaxRun + 1 sentinels above every query. The sites are cut into chunks, each
 // written where its sites' pairs could be at most (kv each; `pairs` has room for n kv), and the
-// chunks are then moved together: the result does not depend on the split.
+// chunks are then moved together: the result does not depend on the split. `beside` (if not null)
+// is a coarsening that the calling thread runs before it joins the walks: a level's next grid is
+// a serial sort, which thus overlaps the level's search. The calling thread, because it is running
+// already, where the others may still be waking or be held up by another process on their core.
 template <typename K>
 int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr, int32_t* pairs,
-                       int threads) {
+                       int threads, Coarsening* beside) {
   ptr[0] = 0;
-  if (n == 0) return 0;
+  if (n == 0) {
+    if (beside) coarsen(*beside, threads);
+    return 0;
+  }
   std::vector<int64_t> run_delta, run_first, run_len;
   for (int64_t j = 0; j < kv; ++j) {
     if (!run_len.empty() && deltas[j] == deltas[j - 1] + 1 && run_len.back() < kMaxRun) {
@@ -172,33 +248,38 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
   // on its core does not hold up the rest
   const int64_t chunks = threads == 1 ? 1 : std::min<int64_t>(8 * threads, n / 1024);
   std::vector<int64_t> found(chunks, 0);
-#pragma omp parallel for num_threads(threads) schedule(dynamic, 1)
-  for (int64_t t = 0; t < chunks; ++t) {
-    const int64_t lo = n * t / chunks, hi = n * (t + 1) / chunks;
-    if (lo == hi) continue;
-    std::vector<int64_t> p(runs);
-    for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
-    int32_t* dst = pairs + 2 * lo * kv;
-    int64_t e = 0;
-    for (int64_t i = lo; i < hi; ++i) {
-      const int64_t start = e;
-      for (int64_t r = 0; r < runs; ++r) {
-        const int64_t q = keys[i] + run_delta[r];
-        int64_t pr = p[r];
-        pr += keys[pr] < q;
-        pr += keys[pr] < q;
-        while (keys[pr] < q) ++pr;
-        p[r] = pr;
-        const int32_t j0 = static_cast<int32_t>(run_first[r]);
-        switch (run_len[r]) {  // the common lengths unrolled
-          case 1: e = append_run(keys, pr, q, j0, 1, dst, e); break;
-          case 3: e = append_run(keys, pr, q, j0, 3, dst, e); break;
-          default: e = append_run(keys, pr, q, j0, run_len[r], dst, e);
+#pragma omp parallel num_threads(threads)
+  {
+#pragma omp master
+    if (beside) coarsen(*beside, 1);
+#pragma omp for schedule(dynamic, 1)
+    for (int64_t t = 0; t < chunks; ++t) {
+      const int64_t lo = n * t / chunks, hi = n * (t + 1) / chunks;
+      if (lo == hi) continue;
+      std::vector<int64_t> p(runs);
+      for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
+      int32_t* dst = pairs + 2 * lo * kv;
+      int64_t e = 0;
+      for (int64_t i = lo; i < hi; ++i) {
+        const int64_t start = e;
+        for (int64_t r = 0; r < runs; ++r) {
+          const int64_t q = keys[i] + run_delta[r];
+          int64_t pr = p[r];
+          pr += keys[pr] < q;
+          pr += keys[pr] < q;
+          while (keys[pr] < q) ++pr;
+          p[r] = pr;
+          const int32_t j0 = static_cast<int32_t>(run_first[r]);
+          switch (run_len[r]) {  // the common lengths unrolled
+            case 1: e = append_run(keys, pr, q, j0, 1, dst, e); break;
+            case 3: e = append_run(keys, pr, q, j0, 3, dst, e); break;
+            default: e = append_run(keys, pr, q, j0, run_len[r], dst, e);
+          }
         }
+        ptr[i + 1] = e - start;
       }
-      ptr[i + 1] = e - start;
+      found[t] = e;
     }
-    found[t] = e;
   }
   for (int64_t i = 0; i < n; ++i) ptr[i + 1] += ptr[i];
   for (int64_t t = 1; t < chunks; ++t) {  // each range moves left onto the end of the previous one
@@ -499,13 +580,15 @@ int64_t ln_pack_keys_i64(const int32_t* coords, int64_t n, const int64_t* lo, co
 }
 
 int64_t ln_neighbour_rows_i32(const int32_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
-                              int32_t* pairs, int64_t threads) {
-  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads));
+                              int32_t* pairs, int64_t threads, Coarsening* beside) {
+  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads), beside);
 }
 int64_t ln_neighbour_rows_i64(const int64_t* keys, int64_t n, const int64_t* deltas, int64_t kv, int64_t* ptr,
-                              int32_t* pairs, int64_t threads) {
-  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads));
+                              int32_t* pairs, int64_t threads, Coarsening* beside) {
+  return neighbour_rows(keys, n, deltas, kv, ptr, pairs, static_cast<int>(threads), beside);
 }
+
+void ln_coarsen(Coarsening* job, int64_t threads) { coarsen(*job, static_cast<int>(threads)); }
 
 // The gather table [n_out, kv] of CSR row pairs: entry (s, k) the input row that s reads at
 // offset k, n_in where none.
@@ -679,44 +762,6 @@ int64_t ln_voxelize(const float* points, int64_t n, int64_t c, float voxel_size,
   return m;
 }
 
-// The stride-`factor` grid over sites coords [n, 4] (batch, x, y, z): coarse [m, 4] the unique
-// (b, floor(x / f), floor(y / f), floor(z / f)) in lexicographic order, keys [m] their packed
-// keys (sum of (coord - lo[d]) * place[d], the coarse CoordPacker's), inverse [n] the coarse row
-// of every site, codes [n] its place in its block (coords.block_codes); outputs have room for
-// m = n. Returns m.
-int64_t ln_coarsen(const int32_t* coords, int64_t n, int64_t factor, const int64_t* lo, const int64_t* place,
-                   int32_t* coarse, int64_t* keys_out, int64_t* inverse, int32_t* codes, int64_t threads) {
-  // a power-of-two factor (every stride here) divides by an arithmetic shift: floor division, with
-  // no idiv per coordinate
-  const int shift = (factor & (factor - 1)) == 0 ? __builtin_ctzll(static_cast<uint64_t>(factor)) : -1;
-  auto floor_div = [factor, shift](int64_t v) {
-    return shift >= 0 ? v >> shift : v >= 0 ? v / factor : -((-v + factor - 1) / factor);
-  };
-  std::vector<int64_t> keys(n);
-  for (int64_t i = 0; i < n; ++i) {
-    int64_t key = (coords[4 * i] - lo[0]) * place[0];
-    int64_t code = 0;
-    for (int a = 1; a < 4; ++a) {
-      const int64_t q = floor_div(coords[4 * i + a]);
-      key += (q - lo[a]) * place[a];
-      code = code * factor + (coords[4 * i + a] - q * factor);
-    }
-    keys[i] = key;
-    codes[i] = static_cast<int32_t>(code);
-  }
-  std::vector<int32_t> order;
-  std::vector<int64_t> first;
-  const int64_t m = sorted_runs(keys.data(), n, order, first, static_cast<int>(threads));
-  for (int64_t u = 0; u < m; ++u) {
-    const int64_t i0 = order[first[u]];
-    keys_out[u] = keys[i0];
-    coarse[4 * u] = coords[4 * i0];
-    for (int a = 1; a < 4; ++a) coarse[4 * u + a] = static_cast<int32_t>(floor_div(coords[4 * i0 + a]));
-    for (int64_t e = first[u]; e < first[u + 1]; ++e) inverse[order[e]] = u;
-  }
-  return m;
-}
-
 // The gather table of the transposed conv [n_in, kv]: out[i * kv + k] = o where table(o, k) = i
 // (each input feeds at most one output per offset), n_out where none; absent entries go to the
 // scratch row n_in (out has n_in + 1 rows). Sequential reads of the table, one thread.
@@ -780,26 +825,6 @@ void ln_weight_grad(const float* x, int64_t cin, const float* grad, int64_t cout
                  grad[static_cast<int64_t>(cols[2 * e]) * cout + o];
         dwk[c * cout + o] = sum;
       }
-  }
-}
-
-// The row lists of a strided conv with kernel = stride from its fine sites' coarse rows and block
-// codes: coarse row u's pairs (code, fine row), in code order; ptr [m + 1], pairs [n, 2].
-void ln_child_lists(const int64_t* parent, const int32_t* codes, int64_t n, int64_t m, int64_t* ptr, int32_t* pairs) {
-  std::fill(ptr, ptr + m + 1, 0);
-  for (int64_t i = 0; i < n; ++i) ++ptr[parent[i] + 1];
-  for (int64_t u = 0; u < m; ++u) ptr[u + 1] += ptr[u];
-  std::vector<int64_t> next(ptr, ptr + m);
-  for (int64_t i = 0; i < n; ++i) {  // fine rows in order; then each row sorted by code
-    int32_t* row = pairs + 2 * ptr[parent[i]];
-    int64_t e = next[parent[i]]++ - ptr[parent[i]];
-    while (e > 0 && row[2 * (e - 1)] > codes[i]) {
-      row[2 * e] = row[2 * (e - 1)];
-      row[2 * e + 1] = row[2 * (e - 1) + 1];
-      --e;
-    }
-    row[2 * e] = codes[i];
-    row[2 * e + 1] = static_cast<int32_t>(i);
   }
 }
 

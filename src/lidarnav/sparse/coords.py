@@ -89,21 +89,31 @@ def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
     return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
 
 
-def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
+def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int, job: "native.Coarsening | None" = None):
     """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`.
 
-    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N]):
-    the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)),
-    and i lies at block_codes[i] in its block.
+    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N],
+    lists): the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f),
+    floor(z/f)), and i lies at block_codes[i] in its block; lists are the row lists of the strided
+    conv with kernel = stride from the native path, else None. `job`: this coarsening
+    (coarse_job), already run beside other work; else it runs here.
     """
     coarse_packer = packer.coarsened(factor)
-    if native.available(coords):
-        coarse, keys, inverse, codes = native.coarsen(coords, factor, coarse_packer.lo, coarse_packer.place)
-        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes
+    if job is None and native.available(coords):
+        job = coarse_job(coords, packer, factor).run()
+    if job is not None:
+        coarse, keys, inverse, codes, lists = job.result()
+        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes, lists
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
     keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
-    return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor)
+    return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor), None
+
+
+def coarse_job(coords: torch.Tensor, packer: CoordPacker, factor: int) -> "native.Coarsening":
+    """Native only: coarse_keys' coarsening as a job to run beside other work (native.neighbour_rows)."""
+    coarse_packer = packer.coarsened(factor)
+    return native.Coarsening(coords, factor, coarse_packer.lo, coarse_packer.place)
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

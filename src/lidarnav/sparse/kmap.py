@@ -364,14 +364,14 @@ def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], li
     return in_idx, out_idx
 
 
-def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1
-                ) -> tuple[torch.Tensor, torch.Tensor]:
+def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1,
+                beside: "native.Coarsening | None" = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Native only: the row lists of a submanifold conv over sorted unique `keys`, by one merge
-    walk per (x, y) column of the kernel (native.neighbour_rows): the pairs of
-    neighbour_table(search_half(...)), row by row."""
+    walk per (x, y) column of the kernel (native.neighbour_rows, which runs the coarsening `beside`
+    on one of its threads): the pairs of neighbour_table(search_half(...)), row by row."""
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
-    return native.neighbour_rows(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)])
+    return native.neighbour_rows(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)], beside)
 
 
 def map_from_rows(lists: tuple[torch.Tensor, torch.Tensor], kernel_size: int) -> KernelMap:
@@ -450,11 +450,13 @@ def strided_map(
     codes: torch.Tensor,
     kernel_size: int,
     stride: int,
+    child_lists: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> KernelMap:
     """Map of a strided conv: output p (a coarse site) reads input s * p + o_i.
 
     For kernel size == stride (offsets 0..s-1) every input has exactly one output, its coarse
-    site `inverse`, at its offset `codes` (block_codes), so the map needs no search. Otherwise
+    site `inverse`, at its offset `codes` (block_codes), so the map needs no search; its row
+    lists are `child_lists` where the native coarsening made them (coords.coarse_keys). Otherwise
     each offset searches the coarse sites whose fine image s * p + o is an input.
     """
     n = coords.shape[0]
@@ -469,9 +471,8 @@ def strided_map(
             counts = counts.tolist()
             return list(torch.split(order, counts)), list(torch.split(inverse[order], counts))
 
-        lists = (lambda: native.child_lists(inverse, codes, n_out, volume)) if native.available(codes) else None
         return KernelMap(n, n_out, volume, pairs, table=lambda: child_table(codes, inverse, n_out, volume)[:n_out],
-                         lists=lists)
+                         lists=child_lists)
     in_idx, out_idx = [], []
     for o in offsets:
         shifted = coords.clone()

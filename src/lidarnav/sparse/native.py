@@ -93,14 +93,13 @@ def _library() -> ctypes.CDLL | None:
     for name, args, res in [
         ("ln_voxelize", [ptr, i64, i64, ctypes.c_float, ptr, ptr, ptr, i64], i64),
         ("ln_filter_points", [ptr, i64, i64, ctypes.c_float, ptr], i64),
-        ("ln_coarsen", [ptr, i64, i64, ptr, ptr, ptr, ptr, ptr, ptr, i64], i64),
-        ("ln_child_lists", [ptr, ptr, i64, i64, ptr, ptr], None),
+        ("ln_coarsen", [ptr, i64], None),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_pack_keys_i32", [ptr, i64, ptr, ptr, ptr], i64),
         ("ln_pack_keys_i64", [ptr, i64, ptr, ptr, ptr], i64),
-        ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
-        ("ln_neighbour_rows_i64", [ptr, i64, ptr, i64, ptr, ptr, i64], i64),
+        ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64, ptr], i64),
+        ("ln_neighbour_rows_i64", [ptr, i64, ptr, i64, ptr, ptr, i64, ptr], i64),
         ("ln_rows_table", [ptr, ptr, i64, i64, i64, ptr], None),
         ("ln_count_half", [ptr, i64, i64, ptr], None),
         ("ln_compact_half", [ptr, i64, i64, ptr, ptr], None),
@@ -203,32 +202,40 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     return coords[:m].clone(), feats[:m].clone(), inverse
 
 
-def coarsen(coords: torch.Tensor, factor: int, lo: list[int], place: list[int]
-            ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+class Coarsening:
     """Native only (coords.coarse_keys has the torch path): the stride-`factor` grid over sites
-    [N, 4] int32: (coarse coords [M, 4] int32 in key order, their int64 keys
-    sum((coord - lo) * place), the coarse row of every site, its block code)."""
-    coords = _contiguous(coords, torch.int32)
-    n = coords.shape[0]
-    coarse = torch.empty(n, 4, dtype=torch.int32)
-    keys = torch.empty(n, dtype=torch.int64)
-    inverse = torch.empty(n, dtype=torch.int64)
-    codes = torch.empty(n, dtype=torch.int32)
-    lo_t, place_t = _int64(lo), _int64(place)
-    m = _library().ln_coarsen(_p(coords), n, factor, _p(lo_t), _p(place_t), _p(coarse), _p(keys), _p(inverse),
-                              _p(codes), torch.get_num_threads())
-    return coarse[:m].clone(), keys[:m].clone(), inverse, codes
+    [N, 4] int32 whose coarse packer has bounds `lo` and place values `place`, run alone (run) or
+    beside a neighbour search (neighbour_rows). result(): coarse coords [M, 4] int32 in key order,
+    their int64 keys sum((coord - lo) * place), the coarse row of every site, its block code, and
+    the row lists (row_lists) of the strided conv with kernel = stride, whose gather table is
+    kmap.child_table: coarse row u's pairs (block code, fine row), in code order."""
 
+    class _Job(ctypes.Structure):  # struct Coarsening in _index.cpp, field for field
+        _fields_ = [("coords", ctypes.c_void_p), ("n", ctypes.c_int64), ("factor", ctypes.c_int64),
+                    ("lo", ctypes.c_void_p), ("place", ctypes.c_void_p), ("coarse", ctypes.c_void_p),
+                    ("keys", ctypes.c_void_p), ("inverse", ctypes.c_void_p), ("codes", ctypes.c_void_p),
+                    ("child_ptr", ctypes.c_void_p), ("child_pairs", ctypes.c_void_p), ("m", ctypes.c_int64)]
 
-def child_lists(parent: torch.Tensor, codes: torch.Tensor, n_coarse: int, slots: int
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Native only: the row lists (row_lists) of a strided conv with kernel = stride, whose gather
-    table is kmap.child_table: coarse row u's pairs (block code, fine row), in code order."""
-    parent, codes = _contiguous(parent, torch.int64), _contiguous(codes, torch.int32)
-    ptr = torch.empty(n_coarse + 1, dtype=torch.int64)
-    pairs = torch.empty(parent.numel(), 2, dtype=torch.int32)
-    _library().ln_child_lists(_p(parent), _p(codes), parent.numel(), n_coarse, _p(ptr), _p(pairs))
-    return ptr, pairs
+    def __init__(self, coords: torch.Tensor, factor: int, lo: list[int], place: list[int]):
+        n = coords.shape[0]
+        self._tensors = {  # the job's memory: these hold it while the library writes
+            "coords": _contiguous(coords, torch.int32), "lo": _int64(lo), "place": _int64(place),
+            "coarse": torch.empty(n, 4, dtype=torch.int32), "keys": torch.empty(n, dtype=torch.int64),
+            "inverse": torch.empty(n, dtype=torch.int64), "codes": torch.empty(n, dtype=torch.int32),
+            "child_ptr": torch.empty(n + 1, dtype=torch.int64), "child_pairs": torch.empty(n, 2, dtype=torch.int32),
+        }
+        self.job = self._Job(n=n, factor=factor, m=-1, **{name: _p(t) for name, t in self._tensors.items()})
+
+    def run(self) -> "Coarsening":
+        """Runs the job alone, on torch.get_num_threads() threads."""
+        _library().ln_coarsen(ctypes.byref(self.job), torch.get_num_threads())
+        return self
+
+    def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                              tuple[torch.Tensor, torch.Tensor]]:
+        m, t = self.job.m, self._tensors
+        lists = (t["child_ptr"][:m + 1], t["child_pairs"])
+        return t["coarse"][:m].clone(), t["keys"][:m].clone(), t["inverse"], t["codes"], lists
 
 
 def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torch.dtype
@@ -243,18 +250,20 @@ def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torc
     return keys, bool(ascending)
 
 
-def neighbour_rows(keys: torch.Tensor, deltas: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+def neighbour_rows(keys: torch.Tensor, deltas: list[int], beside: Coarsening | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Native only: the row lists (see row_lists) of a submanifold conv over sorted unique int32 or
     int64 `keys`: site i reads row r at offset j when keys[r] = keys[i] + deltas[j], deltas
     ascending (a kernel's offsets in order). Runs on torch.get_num_threads() threads (the same
-    result at any count)."""
+    result at any count), one of which first runs the coarsening `beside` if given."""
     keys = _contiguous(keys)
     n, kv = keys.numel(), len(deltas)
     ptr = torch.empty(n + 1, dtype=torch.int64)
     pairs = torch.empty(n * kv, 2, dtype=torch.int32)  # room for every offset; only what is found is touched
     shifts = _int64(deltas)
     total = getattr(_library(), f"ln_neighbour_rows_{_SUFFIX[keys.dtype]}")(
-        _p(keys), n, _p(shifts), kv, _p(ptr), _p(pairs), torch.get_num_threads())
+        _p(keys), n, _p(shifts), kv, _p(ptr), _p(pairs), torch.get_num_threads(),
+        None if beside is None else ctypes.byref(beside.job))
     return ptr, pairs[:total]
 
 

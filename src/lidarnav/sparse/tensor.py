@@ -7,7 +7,7 @@ from typing import Sequence
 import torch
 
 from . import native
-from .coords import CoordPacker, coarse_keys
+from .coords import CoordPacker, coarse_job, coarse_keys
 from .kmap import (
     KernelMap, child_table, half_from_parent, map_from_half, map_from_rows, neighbour_table, search_half,
     search_rows, strided_map,
@@ -59,7 +59,14 @@ class MapCache:
         if kmap is None:
             packer, keys, order = self._keys(stride)
             if native.available(keys) and order is None:  # row lists by one merge walk per kernel column
-                kmap = map_from_rows(search_rows(keys, packer, kernel_size, dilation), kernel_size)
+                # with a 3x3x3 map the stride-2 grid too (the torch path reads the map off it; a
+                # stride-2 conv needs it), coarsened on one thread while the others walk
+                job = None
+                if (kernel_size, dilation) == (3, 1) and ("parent", stride, 2) not in self._store:
+                    job = coarse_job(self.coords(stride), packer, 2)
+                kmap = map_from_rows(search_rows(keys, packer, kernel_size, dilation, job), kernel_size)
+                if job is not None:
+                    self._coarse(stride, 2, job)
             else:
                 kmap = map_from_half(self._half(stride, kernel_size, dilation), kernel_size)
             self._store[key] = kmap
@@ -98,17 +105,20 @@ class MapCache:
             self._store[key] = table
         return table
 
-    def _coarse(self, stride: int, factor: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def _coarse(self, stride: int, factor: int, job: "native.Coarsening | None" = None
+                ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """The coarse row of every site on the stride * factor grid, whose coords and keys this
-        stores, and its place in its block (coords.block_codes); cached."""
+        stores, its place in its block (coords.block_codes), and the native path's row lists of
+        the strided conv with kernel = stride (else None); cached. `job`: the grid's coarsening
+        (coords.coarse_job), already run."""
         key = ("parent", stride, factor)
         entry = self._store.get(key)
         if entry is None:
             packer, _, _ = self._keys(stride)
-            coarse_packer, keys, coarse, parent, codes = coarse_keys(self.coords(stride), packer, factor)
+            coarse_packer, keys, coarse, parent, codes, lists = coarse_keys(self.coords(stride), packer, factor, job)
             self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
             self.set_coords(stride * factor, coarse)
-            entry = self._store[key] = (parent, codes)
+            entry = self._store[key] = (parent, codes, lists)
         return entry
 
     def _coarsens(self, stride: int) -> bool:
@@ -121,7 +131,7 @@ class MapCache:
         key = ("children", stride)
         entry = self._store.get(key)
         if entry is None:
-            parent, codes = self._coarse(stride, 2)
+            parent, codes, _ = self._coarse(stride, 2)
             parent = parent.to(torch.int32)
             entry = (codes, parent, child_table(codes, parent, len(self.coords(2 * stride))))
             self._store[key] = entry
@@ -132,10 +142,10 @@ class MapCache:
         key = ("down", stride, kernel_size, factor)
         entry = self._store.get(key)
         if entry is None:
-            parent, codes = self._coarse(stride, factor)
+            parent, codes, lists = self._coarse(stride, factor)
             packer, keys, _ = self._keys(stride * factor)
             fine = self.coords(stride)
-            kmap = strided_map(fine, keys, packer, parent, codes, kernel_size, factor)
+            kmap = strided_map(fine, keys, packer, parent, codes, kernel_size, factor, lists)
             entry = (self.coords(stride * factor), kmap)
             self._store[key] = entry
         return entry
