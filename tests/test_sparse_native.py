@@ -12,7 +12,7 @@ import sys
 import pytest
 import torch
 
-from lidarnav.sparse import SparseTensor, native, voxelize
+from lidarnav.sparse import SparseTensor, kernel_offsets, native, voxelize
 from lidarnav.sparse.conv import _conv_backward, _conv_forward
 from lidarnav.sparse.coords import CoordPacker, coarse_keys
 from lidarnav.sparse.kmap import child_table, neighbour_table, search_half, search_rows, transpose_table
@@ -127,9 +127,22 @@ def test_packed_keys_equal_the_torch_path_and_say_whether_they_ascend():
     c = sites(30000, 6)  # sorted and unique
     for grid, ascending in ((c, True), (c.flip(0), False), (torch.cat([c, c[-1:]]), False), (c[:1], True)):
         packer = CoordPacker.of(grid)
+        with native.torch_ops_only():
+            assert CoordPacker.of(grid).bounds == packer.bounds
         for dtype in (torch.int32, torch.int64):
             keys, up = native.pack_keys(grid, packer.lo, packer.place, dtype)
             assert up == ascending and torch.equal(keys, packer.pack(grid).to(dtype))
+
+
+def test_a_kernels_deltas_are_its_offsets_deltas():
+    packer = CoordPacker.of(sites(1000, 2))
+    offsets = kernel_offsets(5, 2)
+    # a shift by o moves a key by its delta
+    c = torch.tensor([[0, 3, -2, 5]], dtype=torch.int32)
+    moved = torch.cat([c[:, :1].expand(len(offsets), 1), c[:, 1:] + torch.tensor(offsets, dtype=torch.int32)], 1)
+    assert (packer.pack(moved) - packer.pack(c)).tolist() == packer.deltas(offsets)
+    with pytest.raises(ValueError, match=r"offset \(0, -9, 1\) exceeds"):
+        packer.deltas([(0, 0, 0), (0, -9, 1)])
 
 
 def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():

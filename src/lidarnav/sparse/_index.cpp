@@ -129,8 +129,7 @@ int64_t unique_inverse(const K* keys, int64_t n, K* uniq, int64_t* inverse, int 
 struct Coarsening {
   const int32_t* coords;
   int64_t n, factor;
-  const int64_t* lo;
-  const int64_t* place;
+  int64_t lo[4], place[4];
   int32_t* coarse;
   int64_t* keys;
   int64_t* inverse;
@@ -570,6 +569,20 @@ int64_t ln_unique_inverse_i32(const int32_t* keys, int64_t n, int32_t* uniq, int
 }
 int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int64_t* inverse, int64_t threads) {
   return unique_inverse(keys, n, uniq, inverse, static_cast<int>(threads));
+}
+
+// The smallest and largest coordinate of sites [n, 4] per column, n > 0 (torch.aminmax over dim 0
+// is a slow reduction on so narrow a tensor).
+void ln_bounds(const int32_t* coords, int64_t n, int64_t* lo, int64_t* hi) {
+  int32_t small[4], large[4];
+  for (int a = 0; a < 4; ++a) small[a] = large[a] = coords[a];
+  for (int64_t i = 1; i < n; ++i)
+    for (int a = 0; a < 4; ++a) {
+      small[a] = std::min(small[a], coords[4 * i + a]);
+      large[a] = std::max(large[a], coords[4 * i + a]);
+    }
+  std::copy(small, small + 4, lo);
+  std::copy(large, large + 4, hi);
 }
 
 int64_t ln_pack_keys_i32(const int32_t* coords, int64_t n, const int64_t* lo, const int64_t* place, int32_t* keys) {

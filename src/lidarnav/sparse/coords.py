@@ -10,6 +10,9 @@ about twice as fast) and int64 otherwise.
 
 from __future__ import annotations
 
+import itertools
+from typing import Sequence
+
 import torch
 
 from . import native
@@ -45,6 +48,8 @@ class CoordPacker:
         """The packer of the bounding box of `coords` [N, 4]."""
         if coords.shape[0] == 0:
             return cls([0] * 4, [0] * 4, coords.device, margin)
+        if native.available(coords) and coords.dtype == torch.int32:
+            return cls(*native.bounds(coords), coords.device, margin)
         lo, hi = torch.aminmax(coords, dim=0)
         return cls(lo.tolist(), hi.tolist(), coords.device, margin)
 
@@ -75,9 +80,15 @@ class CoordPacker:
 
     def delta(self, offset: tuple[int, int, int]) -> int:
         """Key difference of a spatial offset (dx, dy, dz); exact while |d| <= margin."""
-        if max(abs(o) for o in offset) > self.margin:
-            raise ValueError(f"offset {offset} exceeds the packing margin {self.margin}")
-        return offset[0] * self.place[1] + offset[1] * self.place[2] + offset[2]
+        return self.deltas([offset])[0]
+
+    def deltas(self, offsets: Sequence[tuple[int, int, int]]) -> list[int]:
+        """The delta of each offset (a kernel's: one check of the margin for all)."""
+        if max(map(abs, itertools.chain.from_iterable(offsets))) > self.margin:
+            bad = next(o for o in offsets if max(map(abs, o)) > self.margin)
+            raise ValueError(f"offset {bad} exceeds the packing margin {self.margin}")
+        px, py = self.place[1], self.place[2]
+        return [ox * px + oy * py + oz for ox, oy, oz in offsets]
 
 
 def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:

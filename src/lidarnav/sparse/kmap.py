@@ -23,11 +23,14 @@ from .coords import CoordPacker
 
 def kernel_offsets(kernel_size: int, dilation: int = 1) -> list[tuple[int, int, int]]:
     """The offsets o_i of a kernel, in weight order (for an even kernel: 0 .. k - 1)."""
+    return list(_offsets(kernel_size, dilation))
+
+
+@functools.lru_cache(maxsize=None)
+def _offsets(kernel_size: int, dilation: int) -> tuple[tuple[int, int, int], ...]:
+    """kernel_offsets, built once: every level of a pass asks for them."""
     r = (kernel_size - 1) // 2
-    return [
-        tuple((a - r) * dilation for a in axes)
-        for axes in itertools.product(range(kernel_size), repeat=3)
-    ]
+    return tuple(tuple((a - r) * dilation for a in axes) for axes in itertools.product(range(kernel_size), repeat=3))
 
 
 # Weight gradients reduce over all pairs of an offset. One long GEMM lets the BLAS split that
@@ -371,7 +374,7 @@ def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilat
     on one of its threads): the pairs of neighbour_table(search_half(...)), row by row."""
     if kernel_size % 2 != 1:
         raise ValueError(f"submanifold convolution needs an odd kernel size, got {kernel_size}")
-    return native.neighbour_rows(keys, [packer.delta(o) for o in kernel_offsets(kernel_size, dilation)], beside)
+    return native.neighbour_rows(keys, packer.deltas(_offsets(kernel_size, dilation)), beside)
 
 
 def map_from_rows(lists: tuple[torch.Tensor, torch.Tensor], kernel_size: int) -> KernelMap:
@@ -462,7 +465,6 @@ def strided_map(
     n = coords.shape[0]
     dev = coords.device
     volume = kernel_size**3
-    offsets = kernel_offsets(kernel_size)
     if kernel_size == stride:
         n_out = coarse_keys.numel()
 
@@ -474,7 +476,7 @@ def strided_map(
         return KernelMap(n, n_out, volume, pairs, table=lambda: child_table(codes, inverse, n_out, volume)[:n_out],
                          lists=child_lists)
     in_idx, out_idx = [], []
-    for o in offsets:
+    for o in _offsets(kernel_size, 1):
         shifted = coords.clone()
         shifted[:, 1:] -= torch.tensor(o, dtype=coords.dtype, device=dev)
         ok = (torch.remainder(shifted[:, 1:], stride) == 0).all(1)

@@ -96,6 +96,7 @@ def _library() -> ctypes.CDLL | None:
         ("ln_coarsen", [ptr, i64], None),
         ("ln_unique_inverse_i32", [ptr, i64, ptr, ptr, i64], i64),
         ("ln_unique_inverse_i64", [ptr, i64, ptr, ptr, i64], i64),
+        ("ln_bounds", [ptr, i64, ptr, ptr], None),
         ("ln_pack_keys_i32", [ptr, i64, ptr, ptr, ptr], i64),
         ("ln_pack_keys_i64", [ptr, i64, ptr, ptr, ptr], i64),
         ("ln_neighbour_rows_i32", [ptr, i64, ptr, i64, ptr, ptr, i64, ptr], i64),
@@ -152,9 +153,10 @@ def _p(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-def _int64(values: list[int]) -> torch.Tensor:
-    """Python ints as the int64 array an entry point reads (bounds, place values, key shifts)."""
-    return torch.tensor(values, dtype=torch.int64)
+def _int64(values: list[int]) -> ctypes.Array:
+    """Python ints as the int64 array an entry point reads (bounds, place values, key shifts): a
+    ctypes array, which costs a fraction of a tensor's making."""
+    return (ctypes.c_int64 * len(values))(*values)
 
 
 def _contiguous(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -212,19 +214,20 @@ class Coarsening:
 
     class _Job(ctypes.Structure):  # struct Coarsening in _index.cpp, field for field
         _fields_ = [("coords", ctypes.c_void_p), ("n", ctypes.c_int64), ("factor", ctypes.c_int64),
-                    ("lo", ctypes.c_void_p), ("place", ctypes.c_void_p), ("coarse", ctypes.c_void_p),
+                    ("lo", ctypes.c_int64 * 4), ("place", ctypes.c_int64 * 4), ("coarse", ctypes.c_void_p),
                     ("keys", ctypes.c_void_p), ("inverse", ctypes.c_void_p), ("codes", ctypes.c_void_p),
                     ("child_ptr", ctypes.c_void_p), ("child_pairs", ctypes.c_void_p), ("m", ctypes.c_int64)]
 
     def __init__(self, coords: torch.Tensor, factor: int, lo: list[int], place: list[int]):
         n = coords.shape[0]
         self._tensors = {  # the job's memory: these hold it while the library writes
-            "coords": _contiguous(coords, torch.int32), "lo": _int64(lo), "place": _int64(place),
+            "coords": _contiguous(coords, torch.int32),
             "coarse": torch.empty(n, 4, dtype=torch.int32), "keys": torch.empty(n, dtype=torch.int64),
             "inverse": torch.empty(n, dtype=torch.int64), "codes": torch.empty(n, dtype=torch.int32),
             "child_ptr": torch.empty(n + 1, dtype=torch.int64), "child_pairs": torch.empty(n, 2, dtype=torch.int32),
         }
-        self.job = self._Job(n=n, factor=factor, m=-1, **{name: _p(t) for name, t in self._tensors.items()})
+        self.job = self._Job(n=n, factor=factor, lo=_int64(lo), place=_int64(place), m=-1,
+                             **{name: _p(t) for name, t in self._tensors.items()})
 
     def run(self) -> "Coarsening":
         """Runs the job alone, on torch.get_num_threads() threads."""
@@ -238,15 +241,21 @@ class Coarsening:
         return t["coarse"][:m].clone(), t["keys"][:m].clone(), t["inverse"], t["codes"], lists
 
 
+def bounds(coords: torch.Tensor) -> tuple[list[int], list[int]]:
+    """Native only: the smallest and largest coordinate per column of sites [N > 0, 4] int32."""
+    lo, hi = _int64([0] * 4), _int64([0] * 4)
+    _library().ln_bounds(_p(_contiguous(coords)), coords.shape[0], lo, hi)
+    return list(lo), list(hi)
+
+
 def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torch.dtype
               ) -> tuple[torch.Tensor, bool]:
     """Native only (CoordPacker.pack has the torch path): the keys of sites [N, 4],
     sum((coords - lo) * place) as `dtype` (int32 or int64), and whether they strictly ascend."""
     coords = _contiguous(coords, torch.int32)
     keys = torch.empty(coords.shape[0], dtype=dtype)
-    lo_t, place_t = _int64(lo), _int64(place)
-    ascending = getattr(_library(), f"ln_pack_keys_{_SUFFIX[dtype]}")(_p(coords), coords.shape[0], _p(lo_t),
-                                                                      _p(place_t), _p(keys))
+    ascending = getattr(_library(), f"ln_pack_keys_{_SUFFIX[dtype]}")(_p(coords), coords.shape[0], _int64(lo),
+                                                                      _int64(place), _p(keys))
     return keys, bool(ascending)
 
 
@@ -260,9 +269,8 @@ def neighbour_rows(keys: torch.Tensor, deltas: list[int], beside: Coarsening | N
     n, kv = keys.numel(), len(deltas)
     ptr = torch.empty(n + 1, dtype=torch.int64)
     pairs = torch.empty(n * kv, 2, dtype=torch.int32)  # room for every offset; only what is found is touched
-    shifts = _int64(deltas)
     total = getattr(_library(), f"ln_neighbour_rows_{_SUFFIX[keys.dtype]}")(
-        _p(keys), n, _p(shifts), kv, _p(ptr), _p(pairs), torch.get_num_threads(),
+        _p(keys), n, _int64(deltas), kv, _p(ptr), _p(pairs), torch.get_num_threads(),
         None if beside is None else ctypes.byref(beside.job))
     return ptr, pairs[:total]
 
