@@ -237,8 +237,8 @@ class Coarsening:
     def result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
                               tuple[torch.Tensor, torch.Tensor]]:
         m, t = self.job.m, self._tensors
-        lists = (t["child_ptr"][:m + 1], t["child_pairs"])
-        return t["coarse"][:m].clone(), t["keys"][:m].clone(), t["inverse"], t["codes"], lists
+        # views, not copies: the room past m is a few hundred KB, where a copy is a parallel region
+        return t["coarse"][:m], t["keys"][:m], t["inverse"], t["codes"], (t["child_ptr"][:m + 1], t["child_pairs"])
 
 
 def bounds(coords: torch.Tensor) -> tuple[list[int], list[int]]:
