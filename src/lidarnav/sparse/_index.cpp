@@ -205,6 +205,48 @@ __attribute__((always_inline)) inline int64_t append_run(const int64_t* keys, in
   return e;
 }
 
+// A kernel's runs of consecutive deltas (see neighbour_rows): the r-th starts at delta[r], offset
+// first[r], and has len[r] deltas.
+struct Runs {
+  const int64_t* delta;
+  const int64_t* first;
+  const int64_t* len;
+  int64_t count;
+};
+
+// The walks of sites [lo, hi) on from positions p (see neighbour_rows): their pairs appended at
+// dst, each site's count at ptr[i + 1]; returns the pairs. Len > 0: every run has that length, a
+// constant that the appends unroll with (a 3x3x3 kernel's; a switch on each run's length costs 5 %
+// of the walk).
+template <int64_t Len>
+int64_t walk_sites(const int64_t* keys, const Runs& runs, int64_t lo, int64_t hi, int64_t* p, int64_t* ptr,
+                   int32_t* dst) {
+  int64_t e = 0;
+  for (int64_t i = lo; i < hi; ++i) {
+    const int64_t start = e;
+    for (int64_t r = 0; r < runs.count; ++r) {
+      const int64_t q = keys[i] + runs.delta[r];
+      int64_t pr = p[r];
+      pr += keys[pr] < q;
+      pr += keys[pr] < q;
+      while (keys[pr] < q) ++pr;
+      p[r] = pr;
+      const int32_t j0 = static_cast<int32_t>(runs.first[r]);
+      if constexpr (Len > 0) {
+        e = append_run(keys, pr, q, j0, Len, dst, e);
+      } else {
+        switch (runs.len[r]) {  // the common lengths unrolled
+          case 1: e = append_run(keys, pr, q, j0, 1, dst, e); break;
+          case 3: e = append_run(keys, pr, q, j0, 3, dst, e); break;
+          default: e = append_run(keys, pr, q, j0, runs.len[r], dst, e);
+        }
+      }
+    }
+    ptr[i + 1] = e - start;
+  }
+  return e;
+}
+
 // The pairs of a submanifold conv over sorted unique keys, row by row in CSR form: site i reads
 // row r at offset j when keys[r] = keys[i] + deltas[j] (deltas in kernel order, so ascending);
 // ptr [n + 1], then its (j, r) pairs at pairs[2 ptr[i] ...], in offset order. Returns the pairs.
@@ -238,7 +280,8 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
       run_len.push_back(1);
     }
   }
-  const int64_t runs = static_cast<int64_t>(run_len.size());
+  const Runs runs{run_delta.data(), run_first.data(), run_len.data(), static_cast<int64_t>(run_len.size())};
+  const bool threes = std::all_of(run_len.begin(), run_len.end(), [](int64_t len) { return len == 3; });
   std::vector<int64_t> padded(keys_in, keys_in + n);
   padded.resize(n + kMaxRun + 1, std::numeric_limits<int64_t>::max());
   const int64_t* keys = padded.data();
@@ -255,29 +298,11 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
     for (int64_t t = 0; t < chunks; ++t) {
       const int64_t lo = n * t / chunks, hi = n * (t + 1) / chunks;
       if (lo == hi) continue;
-      std::vector<int64_t> p(runs);
-      for (int64_t r = 0; r < runs; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
+      std::vector<int64_t> p(runs.count);
+      for (int64_t r = 0; r < runs.count; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
       int32_t* dst = pairs + 2 * lo * kv;
-      int64_t e = 0;
-      for (int64_t i = lo; i < hi; ++i) {
-        const int64_t start = e;
-        for (int64_t r = 0; r < runs; ++r) {
-          const int64_t q = keys[i] + run_delta[r];
-          int64_t pr = p[r];
-          pr += keys[pr] < q;
-          pr += keys[pr] < q;
-          while (keys[pr] < q) ++pr;
-          p[r] = pr;
-          const int32_t j0 = static_cast<int32_t>(run_first[r]);
-          switch (run_len[r]) {  // the common lengths unrolled
-            case 1: e = append_run(keys, pr, q, j0, 1, dst, e); break;
-            case 3: e = append_run(keys, pr, q, j0, 3, dst, e); break;
-            default: e = append_run(keys, pr, q, j0, run_len[r], dst, e);
-          }
-        }
-        ptr[i + 1] = e - start;
-      }
-      found[t] = e;
+      found[t] = threes ? walk_sites<3>(keys, runs, lo, hi, p.data(), ptr, dst)
+                        : walk_sites<0>(keys, runs, lo, hi, p.data(), ptr, dst);
     }
   }
   for (int64_t i = 0; i < n; ++i) ptr[i + 1] += ptr[i];
