@@ -139,15 +139,11 @@ struct Coarsening {
   int64_t m;
 };
 
-void coarsen(Coarsening& job, int threads) {
+// coarsen with floor_div(v) = floor(v / factor).
+template <typename FloorDiv>
+void coarsen_by(Coarsening& job, int threads, FloorDiv floor_div) {
   const int64_t n = job.n, factor = job.factor;
   const int32_t* coords = job.coords;
-  // a power-of-two factor (every stride here) divides by an arithmetic shift: floor division, with
-  // no idiv per coordinate
-  const int shift = (factor & (factor - 1)) == 0 ? __builtin_ctzll(static_cast<uint64_t>(factor)) : -1;
-  auto floor_div = [factor, shift](int64_t v) {
-    return shift >= 0 ? v >> shift : v >= 0 ? v / factor : -((-v + factor - 1) / factor);
-  };
   std::vector<int64_t> keys(n);
   for (int64_t i = 0; i < n; ++i) {
     int64_t key = (coords[4 * i] - job.lo[0]) * job.place[0];
@@ -185,6 +181,18 @@ void coarsen(Coarsening& job, int threads) {
     }
   }
   job.m = m;
+}
+
+void coarsen(Coarsening& job, int threads) {
+  const int64_t factor = job.factor;
+  // a power-of-two factor (every stride here) divides by an arithmetic shift: floor division, with
+  // no idiv per coordinate, and no test of which division in the loops
+  if ((factor & (factor - 1)) == 0) {
+    const int shift = __builtin_ctzll(static_cast<uint64_t>(factor));
+    coarsen_by(job, threads, [shift](int64_t v) { return v >> shift; });
+  } else {
+    coarsen_by(job, threads, [factor](int64_t v) { return v >= 0 ? v / factor : -((-v + factor - 1) / factor); });
+  }
 }
 
 // The hits of one run of `len` consecutive deltas from walk position pr (see neighbour_rows),
