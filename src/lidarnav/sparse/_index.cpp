@@ -139,7 +139,7 @@ struct Coarsening {
   int64_t m;
 };
 
-// coarsen with floor_div(v) = floor(v / factor).
+// A coarsening (see coarsen) with floor_div(v) = floor(v / factor).
 template <typename FloorDiv>
 void coarsen_by(Coarsening& job, int threads, FloorDiv floor_div) {
   const int64_t n = job.n, factor = job.factor;
@@ -222,7 +222,7 @@ struct Runs {
   int64_t count;
 };
 
-// The walks of sites [lo, hi) on from positions p (see neighbour_rows): their pairs appended at
+// The walks of sites [lo, hi), from positions p on (see neighbour_rows): their pairs appended at
 // dst, each site's count at ptr[i + 1]; returns the pairs. Len > 0: every run has that length, a
 // constant that the appends unroll with (a 3x3x3 kernel's; a switch on each run's length costs 5 %
 // of the walk).
@@ -307,7 +307,7 @@ int64_t neighbour_rows(const K* keys_in, int64_t n, const int64_t* deltas, int64
       const int64_t lo = n * t / chunks, hi = n * (t + 1) / chunks;
       if (lo == hi) continue;
       std::vector<int64_t> p(runs.count);
-      for (int64_t r = 0; r < runs.count; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + run_delta[r]) - keys;
+      for (int64_t r = 0; r < runs.count; ++r) p[r] = std::lower_bound(keys, keys + n, keys[lo] + runs.delta[r]) - keys;
       int32_t* dst = pairs + 2 * lo * kv;
       found[t] = threes ? walk_sites<3>(keys, runs, lo, hi, p.data(), ptr, dst)
                         : walk_sites<0>(keys, runs, lo, hi, p.data(), ptr, dst);
@@ -605,17 +605,20 @@ int64_t ln_unique_inverse_i64(const int64_t* keys, int64_t n, int64_t* uniq, int
 }
 
 // The smallest and largest coordinate of sites [n, 4] per column, n > 0 (torch.aminmax over dim 0
-// is a slow reduction on so narrow a tensor).
+// is a slow reduction on so narrow a tensor): a row is one vector of four.
 void ln_bounds(const int32_t* coords, int64_t n, int64_t* lo, int64_t* hi) {
-  int32_t small[4], large[4];
-  for (int a = 0; a < 4; ++a) small[a] = large[a] = coords[a];
-  for (int64_t i = 1; i < n; ++i)
-    for (int a = 0; a < 4; ++a) {
-      small[a] = std::min(small[a], coords[4 * i + a]);
-      large[a] = std::max(large[a], coords[4 * i + a]);
-    }
-  std::copy(small, small + 4, lo);
-  std::copy(large, large + 4, hi);
+  typedef int32_t v4i __attribute__((vector_size(16)));
+  typedef int32_t v4iu __attribute__((vector_size(16), aligned(4), may_alias));
+  v4i small = *reinterpret_cast<const v4iu*>(coords), large = small;
+  for (int64_t i = 1; i < n; ++i) {
+    const v4i row = *reinterpret_cast<const v4iu*>(coords + 4 * i);
+    small = row < small ? row : small;
+    large = row > large ? row : large;
+  }
+  for (int a = 0; a < 4; ++a) {
+    lo[a] = small[a];
+    hi[a] = large[a];
+  }
 }
 
 int64_t ln_pack_keys_i32(const int32_t* coords, int64_t n, const int64_t* lo, const int64_t* place, int32_t* keys) {
