@@ -12,10 +12,10 @@ import sys
 import pytest
 import torch
 
-from lidarnav.sparse import SparseTensor, native, voxelize
+from lidarnav.sparse import SparseTensor, kernel_offsets, native, voxelize
 from lidarnav.sparse.conv import _conv_backward, _conv_forward
 from lidarnav.sparse.coords import CoordPacker, coarse_keys
-from lidarnav.sparse.kmap import neighbour_table, search_half, search_rows, transpose_table
+from lidarnav.sparse.kmap import child_table, neighbour_table, search_half, search_rows, transpose_table
 
 pytestmark = pytest.mark.skipif(not native.available(torch.zeros(0)),
                                 reason="native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
@@ -99,6 +99,22 @@ def test_row_lists_and_transposes_of_a_strided_map():
             assert torch.equal(out_rows, kmap.out_idx[i][order]) and torch.equal(in_rows, kmap.in_idx[i][order])
 
 
+def test_coarse_grid_beside_the_search_is_the_one_built_alone():
+    """A 3x3x3 map's search also coarsens its grid (MapCache.submanifold): the stride-2 grid and
+    the kernel-2 map's row lists are those built on their own, at any thread count."""
+    c = sites(20000, 8)
+    alone = SparseTensor(torch.zeros(len(c), 1), c).maps
+    coords, kmap = alone.downsample(1, 2, 2)
+    for threads in (1, 2):
+        beside = SparseTensor(torch.zeros(len(c), 1), c).maps
+        at_threads(threads, lambda: beside.submanifold(1, 3, 1))
+        assert ("parent", 1, 2) in beside._store
+        got_coords, got = beside.downsample(1, 2, 2)
+        assert torch.equal(got_coords, coords)
+        assert all(torch.equal(a, b) for a, b in zip(got.row_lists(), kmap.row_lists()))
+        assert torch.equal(beside._keys(2)[1], alone._keys(2)[1])
+
+
 def test_mirrored_lists_are_the_transpose():
     c = sites(20000, 9)
     kmap = SparseTensor(torch.zeros(len(c), 1), c).maps.submanifold(1, 3, 1)
@@ -111,9 +127,22 @@ def test_packed_keys_equal_the_torch_path_and_say_whether_they_ascend():
     c = sites(30000, 6)  # sorted and unique
     for grid, ascending in ((c, True), (c.flip(0), False), (torch.cat([c, c[-1:]]), False), (c[:1], True)):
         packer = CoordPacker.of(grid)
+        with native.torch_ops_only():
+            assert CoordPacker.of(grid).bounds == packer.bounds
         for dtype in (torch.int32, torch.int64):
             keys, up = native.pack_keys(grid, packer.lo, packer.place, dtype)
             assert up == ascending and torch.equal(keys, packer.pack(grid).to(dtype))
+
+
+def test_a_kernels_deltas_are_its_offsets_deltas():
+    packer = CoordPacker.of(sites(1000, 2))
+    offsets = kernel_offsets(5, 2)
+    # a shift by o moves a key by its delta
+    c = torch.tensor([[0, 3, -2, 5]], dtype=torch.int32)
+    moved = torch.cat([c[:, :1].expand(len(offsets), 1), c[:, 1:] + torch.tensor(offsets, dtype=torch.int32)], 1)
+    assert (packer.pack(moved) - packer.pack(c)).tolist() == packer.deltas(offsets)
+    with pytest.raises(ValueError, match=r"offset \(0, -9, 1\) exceeds"):
+        packer.deltas([(0, 0, 0), (0, -9, 1)])
 
 
 def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
@@ -137,7 +166,12 @@ def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
             got = coarse_keys(grid, packer, factor)
             with native.torch_ops_only():
                 want = coarse_keys(grid, packer, factor)
-            assert all(torch.equal(a, b) for a, b in zip(got[1:], want[1:]))
+            assert all(torch.equal(a, b) for a, b in zip(got[1:5], want[1:5]))
+            # the kernel = stride conv's row lists: those of its gather table (kmap.child_table)
+            _, keys, _, inverse, codes, lists = got
+            table = child_table(codes, inverse, len(keys), factor**3)[:len(keys)]
+            assert all(torch.equal(a, b) for a, b in zip(lists, native.row_lists(table, len(grid))))
+            assert want[5] is None
 
 
 def test_convs_and_gradients_equal_the_torch_path():

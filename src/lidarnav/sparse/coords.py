@@ -10,6 +10,9 @@ about twice as fast) and int64 otherwise.
 
 from __future__ import annotations
 
+import itertools
+from typing import Sequence
+
 import torch
 
 from . import native
@@ -45,6 +48,8 @@ class CoordPacker:
         """The packer of the bounding box of `coords` [N, 4]."""
         if coords.shape[0] == 0:
             return cls([0] * 4, [0] * 4, coords.device, margin)
+        if native.available(coords) and coords.dtype == torch.int32:
+            return cls(*native.bounds(coords), coords.device, margin)
         lo, hi = torch.aminmax(coords, dim=0)
         return cls(lo.tolist(), hi.tolist(), coords.device, margin)
 
@@ -75,9 +80,15 @@ class CoordPacker:
 
     def delta(self, offset: tuple[int, int, int]) -> int:
         """Key difference of a spatial offset (dx, dy, dz); exact while |d| <= margin."""
-        if max(abs(o) for o in offset) > self.margin:
-            raise ValueError(f"offset {offset} exceeds the packing margin {self.margin}")
-        return offset[0] * self.place[1] + offset[1] * self.place[2] + offset[2]
+        return self.deltas([offset])[0]
+
+    def deltas(self, offsets: Sequence[tuple[int, int, int]]) -> list[int]:
+        """The delta of each offset (a kernel's: one check of the margin for all)."""
+        if max(map(abs, itertools.chain.from_iterable(offsets))) > self.margin:
+            bad = next(o for o in offsets if max(map(abs, o)) > self.margin)
+            raise ValueError(f"offset {bad} exceeds the packing margin {self.margin}")
+        px, py = self.place[1], self.place[2]
+        return [ox * px + oy * py + oz for ox, oy, oz in offsets]
 
 
 def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
@@ -89,21 +100,31 @@ def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
     return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
 
 
-def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
+def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int, job: "native.Coarsening | None" = None):
     """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`.
 
-    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N]):
-    the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f), floor(z/f)),
-    and i lies at block_codes[i] in its block.
+    Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N],
+    lists): the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f),
+    floor(z/f)), and i lies at block_codes[i] in its block; lists are the row lists of the strided
+    conv with kernel = stride from the native path, else None. `job`: this coarsening
+    (coarse_job), already run beside other work; else it runs here.
     """
     coarse_packer = packer.coarsened(factor)
-    if native.available(coords):
-        coarse, keys, inverse, codes = native.coarsen(coords, factor, coarse_packer.lo, coarse_packer.place)
-        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes
+    if job is None and native.available(coords):
+        job = coarse_job(coords, packer, factor).run()
+    if job is not None:
+        coarse, keys, inverse, codes, lists = job.result()
+        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes, lists
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
     keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
-    return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor)
+    return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor), None
+
+
+def coarse_job(coords: torch.Tensor, packer: CoordPacker, factor: int) -> "native.Coarsening":
+    """Native only: coarse_keys' coarsening as a job to run beside other work (native.neighbour_rows)."""
+    coarse_packer = packer.coarsened(factor)
+    return native.Coarsening(coords, factor, coarse_packer.lo, coarse_packer.place)
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
