@@ -342,7 +342,8 @@ class ExpertDriver:
         dx, dy = target[0] - state.x, target[1] - state.y
         c, n = math.cos(state.yaw), math.sin(state.yaw)
         fwd, left = c * dx + n * dy, -n * dx + c * dy
-        kappa = 2.0 * left / max(fwd * fwd + left * left, 1e-6) + self.steer_noise
+        pursuit = 2.0 * left / max(fwd * fwd + left * left, 1e-6)
+        kappa = pursuit + self.steer_noise
         if self._swerve_frames == 0 and self.s >= self._next_swerve:
             in_turn = self._in_turn(self.s)
             if in_turn and not p.swerve_in_turns:  # wait for the next straight stretch
@@ -354,7 +355,7 @@ class ExpertDriver:
                                        else self.rng.uniform(1.5, 2.0)) if in_turn else None
         swerving = self._swerve_frames > 0
         if swerving:
-            kappa = self._swerve_kappa if self._swerve_factor is None else (kappa - self.steer_noise) * self._swerve_factor
+            kappa = self._swerve_kappa if self._swerve_factor is None else pursuit * self._swerve_factor
             self._swerve_frames -= 1
             if self._swerve_frames == 0:
                 self._next_swerve = self._schedule_swerve(self.s)
