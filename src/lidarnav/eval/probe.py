@@ -134,8 +134,9 @@ def _run(args: argparse.Namespace) -> int:
           + ", ".join(f"{d:+g} m {v:+.4f}" for d, v in zip(merged.offsets, merged.x0_offset.mean(0))) + ")")
     print(f"  heading gain  {merged.heading_gain:+.4f} 1/m per rad  (x_0 by yaw: "
           + ", ".join(f"{math.degrees(a):+g} deg {v:+.4f}" for a, v in zip(merged.yaws, merged.x0_yaw.mean(0))) + ")")
+    ratio = merged.shifted_centring_gain / merged.centring_gain if merged.centring_gain else math.nan
     print(f"  shifted scans {merged.shifted_centring_gain:+.4f} 1/m per m    (the centre scan shifted as the shift "
-          "augmentation does; far stronger than the centring gain: the policy reads the augmentation)")
+          f"augmentation does: {ratio:.1f}x the centring gain; far more than 1x means the policy reads the augmentation)")
     if args.json:
         write_json(Path(args.json), {"checkpoint": str(args.checkpoint), "town": args.town, **merged.to_json()})
     return 0
