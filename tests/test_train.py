@@ -197,11 +197,14 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
     config = TINY.with_overrides(["epochs=1", "map=false"])
     Trainer(config, [train], [val], tmp_path / "base", progress=False).fit()
     start = _weights(tmp_path / "base" / BEST_FILE)
-    tuned = Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "max_yaw_deg=30", "return_m=12", "seed=4"]),
+    tuned = Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "max_yaw_deg=30", "return_m=12", "seed=4",
+                                                                       "map_shift_m=0.5", "map_yaw_deg=1"]),
                     [train], [val], tmp_path / "tuned", progress=False)
     assert all(torch.equal(v, start[k]) for k, v in tuned.policy.state_dict().items())
     assert all(c.augmenter.config.max_yaw == pytest.approx(math.radians(30)) for c in tuned.train_caches)
     assert all(c.augmenter.config.return_distance == 12.0 for c in tuned.train_caches)
+    assert all(c.augmenter.config.map_shift_std == 0.5 for c in tuned.train_caches)
+    assert all(c.augmenter.config.map_rotation_std == pytest.approx(math.radians(1)) for c in tuned.train_caches)
     with pytest.raises(ValueError, match="another policy"):
         Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "head=deterministic"]),
                 [train], [val], tmp_path / "other", progress=False)
@@ -209,6 +212,8 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
         config.with_overrides(["max_yaw_deg=-1"])
     with pytest.raises(ValueError, match="return_m"):
         config.with_overrides(["return_m=0"])
+    with pytest.raises(ValueError, match="map_shift_m"):
+        config.with_overrides(["map_shift_m=-1"])
 
 
 def test_turn_share_oversamples_turn_frames(caches, tmp_path):
