@@ -25,7 +25,8 @@ from lidarnav.models.evidential import NIG
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.train.distributed import DistContext
 from lidarnav.train.config import TrainConfig, load_config, preset, preset_notes
-from lidarnav.train.trainer import BEST_FILE, HISTORY_FILE, RESUME_FILE, Trainer, auroc, open_samples, policy_loss
+from lidarnav.train.trainer import (BEST_FILE, HISTORY_FILE, RESUME_FILE, FrameSampler, Trainer, auroc, open_samples,
+                                   policy_loss)
 
 from test_dataset import make_drive  # real KITTI scans with real OXTS as a drive
 
@@ -228,12 +229,26 @@ def test_turn_share_oversamples_turn_frames(caches, tmp_path):
     turns = np.flatnonzero(codes == MANEUVERS.index("turn"))
     assert 0 < len(turns) < len(codes) / 2
     config = TINY.with_overrides(["turn_share=0.5", "max_samples=6"])
-    data, _, _ = open_samples([turned], config, None, config.max_samples, config.turn_share)
-    picked = np.asarray(data.indices)
+    _, _, _, sampler = open_samples([turned], config, None, config.max_samples, config.turn_share)
+    picked = sampler.frames(0)
     assert len(picked) == 6 and np.array_equal(picked, np.unique(picked))
     others = np.setdiff1d(np.arange(len(codes)), turns)
     for group in (turns, others):  # 3 of each, the first, the last and the one half way
         assert np.array_equal(picked[np.isin(picked, group)], group[[0, round((len(group) - 1) / 2), -1]])
+    seen = set()
+    for epoch in range(1, 40):  # later epochs: 3 + 3 other frames of each group, until all were read
+        frames = sampler.frames(epoch)
+        assert len(frames) == 6 and np.isin(frames, turns).sum() == 3
+        seen |= set(frames.tolist())
+    assert not np.array_equal(sampler.frames(1), picked) and seen == set(range(len(codes)))
+    fixed = open_samples([turned], config.with_overrides(["resample=false"]), None, 6, 0.5)[3]
+    assert all(np.array_equal(fixed.frames(epoch), picked) for epoch in range(5))
+    # two processes split an epoch's shuffled frames between them
+    ranks = [FrameSampler(sampler.groups, sampler.counts, seed=3, rank=r, world_size=2) for r in (0, 1)]
+    for r in ranks:
+        r.set_epoch(2)
+    shares = [list(r) for r in ranks]
+    assert [len(x) for x in shares] == [3, 3] and sorted(shares[0] + shares[1]) == sampler.frames(2).tolist()
     with pytest.raises(ValueError, match="turn_share"):
         TINY.with_overrides(["turn_share=0.5", "max_samples=0"])
 

@@ -39,7 +39,10 @@ class TrainConfig(PlainConfig):
     route map, lane-stable frames only without it). voxel_size must match the cache's (it is
     set by `lidarnav prepare --voxel-size`); it is here so a preset cannot silently run on a
     cache of another resolution. max_samples / val_max_samples > 0 keep that many frames, evenly
-    spaced over the caches (consecutive 10 Hz frames are nearly alike). The learning rate decays
+    spaced over the caches (consecutive 10 Hz frames are nearly alike); with resample (training
+    only) each epoch's spacing starts elsewhere, so that epochs read different frames and a long
+    run all of them, while resample=false reads the same frames every epoch (the checkpoints
+    shipped before this setting were trained so). The learning rate decays
     from lr to 0 along a cosine over all steps. threads 0 leaves torch's default.
     max_yaw_deg: the range of the rotation augmentation (the paper's +-10 deg), unless
     rotation_aug is off. max_shift_m > 0 adds a lateral shift augmentation (not the paper's;
@@ -72,6 +75,7 @@ class TrainConfig(PlainConfig):
     map_yaw_deg: float = 9.0
     max_samples: int = 0
     turn_share: float = 0.0
+    resample: bool = True
     # the optimisation
     init: str = ""
     epochs: int = 250

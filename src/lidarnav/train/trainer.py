@@ -2,7 +2,7 @@
 
     lidarnav train --config cpu --data TRAIN_CACHE... --val VAL_CACHE... --out RUN [--set lr=1e-3 ...]
 
-Each epoch draws a new order (DistributedSampler seeded by (seed, epoch)) and new augmentations
+Each epoch draws its frames and their order (FrameSampler, seeded by (seed, epoch)) and new augmentations
 (SampleCache seeded by (seed, epoch, index)); afterwards the policy is validated on held-out
 drives: MAE per lookahead, loss, NIG NLL, and how well the variance flags corrupted scans (AUROC
 of the mean epistemic variance on a corrupted copy of every validation frame against the clean
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler, Subset
 from tqdm import tqdm
 
 from lidarnav.data.augment import AugmentConfig
@@ -57,9 +57,9 @@ _MACHINERY = {"workers", "threads", "log_every"}
 
 
 def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augment: AugmentConfig | None,
-                 limit: int = 0, turn_share: float = 0.0) -> tuple[Dataset, list[SampleCache], PrepareConfig]:
-    """The samples of caches `paths` (training's maneuvers only), `limit` > 0 of them evenly
-    spaced; with `turn_share`, that share of them turn frames (each group evenly spaced).
+                 limit: int = 0, turn_share: float = 0.0) -> tuple[Dataset, list[SampleCache], PrepareConfig, FrameSampler]:
+    """The samples of caches `paths` (training's maneuvers only) and a sampler of `limit` > 0 of
+    them an epoch (all with 0); with `turn_share`, that share of them turn frames.
 
     All caches must have been prepared alike, at the config's voxel size.
     """
@@ -78,20 +78,62 @@ def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augmen
     data: Dataset = caches[0] if len(caches) == 1 else ConcatDataset(caches)
     if len(data) == 0:
         raise ValueError(f"no samples of maneuvers {config.train_maneuvers} in {[str(p) for p in paths]}")
+    limit = limit if 0 < limit < len(data) else len(data)
     if turn_share:
         turns = np.concatenate([c.maneuver_codes for c in caches]) == MANEUVERS.index("turn")
         groups = [np.flatnonzero(turns), np.flatnonzero(~turns)]
-        wanted = [min(round(turn_share * limit), len(groups[0])), 0]
-        wanted[1] = min(limit - wanted[0], len(groups[1]))
-        data = Subset(data, np.sort(np.concatenate([g[_evenly(len(g), k)] for g, k in zip(groups, wanted)])).tolist())
-    elif 0 < limit < len(data):
-        data = Subset(data, _evenly(len(data), limit).tolist())
-    return data, caches, prepare
+        counts = [min(round(turn_share * limit), len(groups[0])), 0]
+        counts[1] = min(limit - counts[0], len(groups[1]))
+    else:
+        groups, counts = [np.arange(len(data))], [limit]
+    return data, caches, prepare, FrameSampler(groups, counts, config.seed, config.resample)
 
 
-def _evenly(n: int, k: int) -> np.ndarray:
-    """k of the positions 0 .. n - 1, evenly spaced (all when k >= n)."""
-    return np.unique(np.linspace(0, n - 1, min(k, n)).round().astype(np.int64)) if k > 0 and n else np.zeros(0, np.int64)
+def _evenly(n: int, k: int, phase: float = 0.0) -> np.ndarray:
+    """k of the positions 0 .. n - 1, evenly spaced from the first to the last (all when k >= n);
+    phase in [0, 1) moves them that share of a spacing on, the last wrapping round to the front."""
+    if k >= n:
+        return np.arange(n)
+    if k <= 0:
+        return np.zeros(0, np.int64)
+    spacing = (n - 1) / max(k - 1, 1)
+    return np.unique((np.linspace(0, n - 1, k) + phase * spacing).round().astype(np.int64) % n)
+
+
+class FrameSampler(Sampler[int]):
+    """This process's share of an epoch's frames, in a new order each epoch.
+
+    `groups` are index arrays into the dataset (turn frames and the others, or all frames) and
+    `counts` how many of each an epoch takes, evenly spaced over the group. With `resample` the
+    spacing starts at a phase that moves on each epoch (golden-ratio steps), so successive epochs
+    read different frames and many epochs read them all; without, every epoch reads the same
+    frames. The order is shuffled by (seed, epoch); process `rank` of `world_size` takes every
+    world_size-th frame from its rank (the remainder of a split is dropped).
+    """
+
+    GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
+
+    def __init__(self, groups: Sequence[np.ndarray], counts: Sequence[int], seed: int = 0, resample: bool = True,
+                 rank: int = 0, world_size: int = 1) -> None:
+        self.groups, self.counts = [np.asarray(g, dtype=np.int64) for g in groups], list(counts)
+        self.seed, self.resample, self.rank, self.world_size = seed, resample, rank, world_size
+        self.epoch = 0
+
+    def frames(self, epoch: int) -> np.ndarray:
+        """The dataset indices epoch `epoch` reads, sorted."""
+        phase = (epoch * self.GOLDEN) % 1.0 if self.resample else 0.0
+        return np.sort(np.concatenate([g[_evenly(len(g), k, phase)] for g, k in zip(self.groups, self.counts)]))
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return sum(self.counts) // self.world_size
+
+    def __iter__(self):
+        frames = self.frames(self.epoch)
+        order = torch.randperm(len(frames), generator=torch.Generator().manual_seed(self.seed + self.epoch)).numpy()
+        return iter(frames[order][self.rank:len(self) * self.world_size:self.world_size].tolist())
 
 
 class CorruptedScans(Dataset):
@@ -180,9 +222,11 @@ class Trainer:
             augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0,
                                     max_shift=config.max_shift_m, return_distance=config.return_m,
                                     map_shift_std=config.map_shift_m, map_rotation_std=math.radians(config.map_yaw_deg))
-        self.train_set, self.train_caches, self.prepare = open_samples(data, config, augment, config.max_samples,
-                                                                       config.turn_share)
-        self.val_set, self.val_caches, val_prepare = open_samples(val, config, None, config.val_max_samples)
+        self.train_set, self.train_caches, self.prepare, self.sampler = open_samples(
+            data, config, augment, config.max_samples, config.turn_share)
+        self.sampler.rank, self.sampler.world_size = ctx.rank, ctx.world_size
+        val_set, self.val_caches, val_prepare, val_frames = open_samples(val, config, None, config.val_max_samples)
+        self.val_set = Subset(val_set, val_frames.frames(0).tolist())
         if val_prepare != self.prepare:
             raise ValueError("the validation caches were prepared with other settings than the training caches")
         torch.manual_seed(config.seed)
@@ -192,8 +236,6 @@ class Trainer:
         self.model = distributed.wrap(self.policy, ctx)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas,
                                           weight_decay=config.weight_decay)
-        self.sampler = DistributedSampler(self.train_set, num_replicas=ctx.world_size, rank=ctx.rank,
-                                          shuffle=True, seed=config.seed)
         self.loader = DataLoader(self.train_set, batch_size=config.batch_size // ctx.world_size, sampler=self.sampler,
                                  collate_fn=collate, num_workers=config.workers)
         self.total_steps = config.epochs * len(self.loader)
@@ -388,7 +430,7 @@ def _train(config: TrainConfig, args: argparse.Namespace, ctx: distributed.DistC
     trainer = Trainer(config, args.data, args.val, out, ctx)
     if ctx.is_main:
         start = f"resuming after epoch {trainer.epoch}" if trainer.epoch else "starting"
-        print(f"{len(trainer.train_set)} training and {len(trainer.val_set)} validation frames, "
+        print(f"{len(trainer.sampler) * trainer.ctx.world_size} training frames an epoch (of {len(trainer.train_set)}) and {len(trainer.val_set)} validation frames, "
               f"{sum(p.numel() for p in trainer.policy.parameters())} parameters; {start}")
     history = trainer.fit()
     if ctx.is_main and history:
