@@ -57,9 +57,10 @@ _MACHINERY = {"workers", "threads", "log_every"}
 
 
 def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augment: AugmentConfig | None,
-                 limit: int = 0, turn_share: float = 0.0) -> tuple[Dataset, list[SampleCache], PrepareConfig, FrameSampler]:
-    """The samples of caches `paths` (training's maneuvers only) and a sampler of `limit` > 0 of
-    them an epoch (all with 0); with `turn_share`, that share of them turn frames.
+                 limit: int = 0, turn_share: float = 0.0, rank: int = 0,
+                 world_size: int = 1) -> tuple[Dataset, list[SampleCache], PrepareConfig, FrameSampler]:
+    """The samples of caches `paths` (training's maneuvers only) and process `rank`'s sampler of
+    `limit` > 0 of them an epoch (all with 0); with `turn_share`, that share of them turn frames.
 
     All caches must have been prepared alike, at the config's voxel size.
     """
@@ -86,7 +87,7 @@ def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augmen
         counts[1] = min(limit - counts[0], len(groups[1]))
     else:
         groups, counts = [np.arange(len(data))], [limit]
-    return data, caches, prepare, FrameSampler(groups, counts, config.seed, config.resample)
+    return data, caches, prepare, FrameSampler(groups, counts, config.seed, config.resample, rank, world_size)
 
 
 def _evenly(n: int, k: int, phase: float = 0.0) -> np.ndarray:
@@ -223,8 +224,7 @@ class Trainer:
                                     max_shift=config.max_shift_m, return_distance=config.return_m,
                                     map_shift_std=config.map_shift_m, map_rotation_std=math.radians(config.map_yaw_deg))
         self.train_set, self.train_caches, self.prepare, self.sampler = open_samples(
-            data, config, augment, config.max_samples, config.turn_share)
-        self.sampler.rank, self.sampler.world_size = ctx.rank, ctx.world_size
+            data, config, augment, config.max_samples, config.turn_share, ctx.rank, ctx.world_size)
         val_set, self.val_caches, val_prepare, val_frames = open_samples(val, config, None, config.val_max_samples)
         self.val_set = Subset(val_set, val_frames.frames(0).tolist())
         if val_prepare != self.prepare:
