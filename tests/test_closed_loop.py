@@ -20,6 +20,7 @@ from lidarnav.sim.driver import lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
 from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
+from lidarnav.sim.vehicle import VehicleState  # noqa: E402
 from lidarnav.sparse import global_avg_pool  # noqa: E402
 
 THIN = LidarConfig(azimuth_steps=60)  # a thin scan keeps the loop quick
@@ -66,6 +67,29 @@ def test_reference_controller_keeps_its_lane_with_failures_every_50m(town, path)
     assert m["realtime_factor"] > 0
     again = run_episode(town, path, ExpertReference(), seed=3, distance_m=150.0)
     assert np.array_equal(ep.x, again.x) and ep.fault == again.fault
+
+
+def test_expert_timing_error_moves_its_pose_along_the_heading_as_an_ou_process(path):
+    sigma, length = 2.0, 30.0
+    states = [VehicleState(x=5.0, y=-3.0, yaw=0.7, speed=3.0, curvature=0.0, accel=0.0, t=0.1 * i, distance=float(i))
+              for i in range(6000)]
+    assert ExpertReference().steering_pose(states[0]) is states[0]
+
+    def errors():
+        expert = ExpertReference(timing_sigma=sigma, timing_length=length)
+        expert.begin(None, path)
+        poses = [expert.steering_pose(st) for st in states]
+        dx, dy = np.array([p.x - 5.0 for p in poses]), np.array([p.y + 3.0 for p in poses])
+        assert np.allclose(dx * math.sin(0.7) - dy * math.cos(0.7), 0.0, atol=1e-9)  # along the heading only
+        return dx * math.cos(0.7) + dy * math.sin(0.7)
+
+    e = errors()
+    assert np.array_equal(e, errors())  # the same route gets the same error
+    assert abs(e.std() - sigma) < 0.25 * sigma
+    lag = int(length)  # 1 m steps: the correlation falls to 1/e over the correlation length
+    assert abs(np.corrcoef(e[:-lag], e[lag:])[0, 1] - math.exp(-1.0)) < 0.15
+    with pytest.raises(ValueError, match="timing_sigma"):
+        ExpertReference(timing_sigma=-1.0)
 
 
 def test_safety_driver_puts_the_car_back_on_the_centre_line(town, path):
@@ -173,6 +197,8 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     assert resumed["throughput"]["simulated_s"] < driven  # counts only what this call drove
     longer = [Scenario(sc.suite, sc.name, sc.town, sc.seed, sc.loop, distance_m=30.0) for sc in scenarios]
     assert commands.drive_jobs(longer, [], [], expert=True)[0].key(THIN) != jobs[0].key(THIN)  # not reused
+    late = commands.drive_jobs(scenarios, [], [], expert=True, expert_timing=2.0)[0]
+    assert late.key(THIN) != jobs[0].key(THIN) and "2 m along" in commands._Driver(tmp_path, THIN).controller(late).label
 
 
 class GpsRecorder(Constant):

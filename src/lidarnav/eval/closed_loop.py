@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -79,26 +79,49 @@ class PolicyController:
 
 
 class ExpertReference:
-    """The reference row: the simulator's expert (pure pursuit on the true pose, exact steering)."""
+    """The reference row: the simulator's expert (pure pursuit on the true pose, exact steering).
 
-    label = "expert (reference: true pose, not learned)"
+    timing_sigma > 0 (m) makes it steer from a position shifted along its heading by an error
+    that wanders slowly over distance (Ornstein-Uhlenbeck, standard deviation timing_sigma,
+    correlation length timing_length m): an expert that places its turns that much early or late,
+    which shows how precisely a controller must know where a junction is (a map placed by the
+    GPS alone knows it to about the GPS error).
+    """
 
-    def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0)) -> None:
-        self.params = params
+    def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0), timing_sigma: float = 0.0,
+                 timing_length: float = 30.0) -> None:
+        if timing_sigma < 0 or not timing_length > 0:
+            raise ValueError("timing_sigma must be >= 0 m and timing_length > 0 m")
+        self.params, self.timing_sigma, self.timing_length = params, timing_sigma, timing_length
+        self.label = ("expert (reference: true pose, not learned)" if not timing_sigma else
+                      f"expert (reference: true pose placed {timing_sigma:g} m along the road, not learned)")
         self.driver: ExpertDriver | None = None
 
     def begin(self, route: RouteMapper, path: LanePath) -> None:
         self.driver = ExpertDriver(path, np.random.default_rng(0), self.params)
         self._started = False
+        self._rng = np.random.default_rng(list(path.nodes[:3]))  # the same error on the same route
+        self._error = self._rng.normal(0.0, self.timing_sigma)
+        self._distance = 0.0
 
     def reset(self) -> None:
         pass  # pure pursuit keeps no state worth forgetting
 
+    def steering_pose(self, truth: VehicleState) -> VehicleState:
+        """The pose the expert steers from: the true one, moved on by the timing error."""
+        if not self.timing_sigma:
+            return truth
+        keep = math.exp(-max(truth.distance - self._distance, 0.0) / self.timing_length)  # exact OU step
+        self._error = keep * self._error + self._rng.normal(0.0, self.timing_sigma * math.sqrt(1.0 - keep * keep))
+        self._distance = truth.distance
+        return replace(truth, x=truth.x + self._error * math.cos(truth.yaw), y=truth.y + self._error * math.sin(truth.yaw))
+
     def control(self, frame: Frame) -> float:
+        pose = self.steering_pose(frame.truth)
         if not self._started:  # the episode may start anywhere along the path
-            self.driver.s = self.driver.path.project(frame.truth.x, frame.truth.y)[0]
+            self.driver.s = self.driver.path.project(pose.x, pose.y)[0]
             self._started = True
-        return self.driver.act(frame.truth).curvature
+        return self.driver.act(pose).curvature
 
 
 @dataclass

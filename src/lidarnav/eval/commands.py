@@ -91,6 +91,7 @@ class Job:
     show_route: bool = True
     skip_repeated: bool = False  # Runtime's skip_repeated
     lead_s: float = 0.0  # Runtime's lead_s
+    timing_sigma: float = 0.0  # the expert's (ExpertReference)
 
     def key(self, lidar: LidarConfig) -> str:
         """What identifies a finished job in a journal: the scenario with all its settings, the
@@ -98,7 +99,8 @@ class Job:
         or another --lane-m, is another job)."""
         settings = hashlib.sha1(repr((self.scenario, lidar)).encode()).hexdigest()[:12]
         if self.checkpoint is None:
-            return f"{self.scenario.name}@{settings} | expert"
+            timing = f" | timing {self.timing_sigma:g} m" if self.timing_sigma else ""
+            return f"{self.scenario.name}@{settings} | expert{timing}"
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
                 f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
@@ -107,11 +109,12 @@ class Job:
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
                expert: bool, without_route: bool = False, skip_repeated: bool = False,
-               lead_s: float = 0.0) -> list[Job]:
+               lead_s: float = 0.0, expert_timing: float = 0.0) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map;
-    skip_repeated, lead_s: the policies' runtimes' settings (Runtime).
+    skip_repeated, lead_s: the policies' runtimes' settings (Runtime); expert_timing: the
+    expert's timing error (ExpertReference's timing_sigma).
     """
     controllers = []
     for ckpt in checkpoints:
@@ -122,7 +125,7 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
                 continue  # a deterministic head has no variance to weight by
             controllers += [(str(ckpt), fusion, show, skip_repeated, lead_s) for show in routes]
     if expert:
-        controllers.append((None, "n/a", True, False, 0.0))
+        controllers.append((None, "n/a", True, False, 0.0, expert_timing))
     if not controllers:
         raise ValueError("nothing to drive: give --checkpoint and/or --expert")
     return [Job(sc, *c) for sc in scenarios for c in controllers]
@@ -138,7 +141,7 @@ class _Driver:
 
     def controller(self, job: Job):
         if job.checkpoint is None:
-            return ExpertReference()
+            return ExpertReference(timing_sigma=job.timing_sigma)
         if job.checkpoint not in self.policies:
             self.policies[job.checkpoint] = load_policy(job.checkpoint)
         policy, prepare = self.policies[job.checkpoint]
@@ -250,8 +253,8 @@ def _drive(args: argparse.Namespace) -> int:
         if s.name not in seen:
             seen.add(s.name)
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
-    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert, args.without_route, args.skip_repeated_scans,
-                      args.lead_s)
+    jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert or args.expert_timing_error > 0,
+                      args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -302,6 +305,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
                    help="policy checkpoint (repeat for several models)")
     p.add_argument("--expert", action="store_true", help="add the expert reference row (true pose, not learned)")
+    p.add_argument("--expert-timing-error", type=float, default=0.0, metavar="M",
+                   help="the expert row steers from a pose placed M m early or late along the road (a slowly "
+                        "wandering error): how precisely turns must be placed (implies --expert)")
     p.add_argument("--without-route", action="store_true",
                    help="also drive each navigation (map) checkpoint with no route on its map")
     p.add_argument("--skip-repeated-scans", action="store_true",
