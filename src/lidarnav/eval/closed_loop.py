@@ -100,7 +100,7 @@ class ExpertReference:
     def begin(self, route: RouteMapper, path: LanePath) -> None:
         self.driver = ExpertDriver(path, np.random.default_rng(0), self.params)
         self._started = False
-        self._rng = np.random.default_rng(list(path.nodes[:3]))  # the same error on the same route
+        self._rng = np.random.default_rng([abs(int(n)) for n in path.nodes[:3]])  # the same error on the same route
         self._error = self._rng.normal(0.0, self.timing_sigma)
         self._distance = 0.0
 
