@@ -79,14 +79,13 @@ def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augmen
     data: Dataset = caches[0] if len(caches) == 1 else ConcatDataset(caches)
     if len(data) == 0:
         raise ValueError(f"no samples of maneuvers {config.train_maneuvers} in {[str(p) for p in paths]}")
-    limit = limit if 0 < limit < len(data) else len(data)
     if turn_share:
         turns = np.concatenate([c.maneuver_codes for c in caches]) == MANEUVERS.index("turn")
         groups = [np.flatnonzero(turns), np.flatnonzero(~turns)]
         counts = [min(round(turn_share * limit), len(groups[0])), 0]
         counts[1] = min(limit - counts[0], len(groups[1]))
     else:
-        groups, counts = [np.arange(len(data))], [limit]
+        groups, counts = [np.arange(len(data))], [limit if 0 < limit < len(data) else len(data)]
     return data, caches, prepare, FrameSampler(groups, counts, config.seed, config.resample, rank, world_size)
 
 
