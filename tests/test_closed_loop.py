@@ -8,6 +8,7 @@ from torch import nn
 pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
 
 from lidarnav.data.dataset import PrepareConfig  # noqa: E402
+from lidarnav.data.localise import localiser_for  # noqa: E402
 from lidarnav.data.labels import LabelConfig  # noqa: E402
 from lidarnav.deploy import Runtime  # noqa: E402
 from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Town,  # noqa: E402
@@ -221,3 +222,26 @@ def test_loop_config_sets_the_gps_error(town, path):
         errors[sigma] = np.median(ctrl.errors)
     # sigma 0 leaves the white jitter (0.3 m per axis); sigma 8 m adds the wandering error
     assert errors[0.0] < 1.0 < errors[8.0]
+
+
+class LocalisingExpert(ExpertReference):
+    """The expert drives; a map localiser runs on the car's sensors beside it, scored against the truth."""
+
+    def begin(self, route, path):
+        super().begin(route, path)
+        self.route, self.localiser, self.errors = route, localiser_for(route.network), []
+
+    def control(self, frame):
+        fix = self.route.fixes(frame.gps.lat, frame.gps.lon)
+        p = self.localiser.step(frame.odometry.t, frame.odometry.speed, frame.gps.heading, fix, frame.scan)
+        truth = np.array([frame.truth.x, frame.truth.y])
+        self.errors.append((np.linalg.norm(p - truth), np.linalg.norm(fix - truth)))
+        return super().control(frame)
+
+
+def test_localiser_places_the_car_by_its_scans_where_the_gps_is_metres_off(town, path):
+    expert = LocalisingExpert()
+    run_episode(town, path, expert, seed=2, config=LoopConfig(faults=None, gps_sigma=5.0), duration_s=20.0)
+    errors = np.array(expert.errors)[20:]  # after two seconds to settle
+    assert np.median(errors[:, 1]) > 2.0  # the GPS
+    assert np.sqrt(np.mean(errors[:, 0] ** 2)) < 0.7  # the ray-cast scans' road surface against the map

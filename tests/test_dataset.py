@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +100,13 @@ def test_resume_keeps_whole_shards_and_checks_settings(cache, tmp_path):
     assert again["samples"] == summary["samples"] and len(SampleCache(copy)) == summary["samples"]
     with pytest.raises(ValueError, match="other settings"):
         prepare([drive_path], copy, PrepareConfig(voxel_size=0.4, shard_size=8))
+    # a cache from before the localised maps drew them at the GPS fix: it resumes as that
+    stored = json.loads((copy / "cache.json").read_text())
+    del stored["localise"]
+    (copy / "cache.json").write_text(json.dumps(stored))
+    assert PrepareConfig.from_json(stored) == replace(CONFIG, localise=False)
+    with pytest.raises(ValueError, match="other settings"):
+        prepare([drive_path], copy, CONFIG)
     with pytest.raises(ValueError, match="not a sample cache"):
         SampleCache(tmp_path)
 

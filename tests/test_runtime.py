@@ -148,7 +148,7 @@ def _straight_route(tmp_path):
 def test_route_map_follows_the_gps_fix(tmp_path):
     route, proj = _straight_route(tmp_path)
     policy = StandIn(uses_map=True)
-    rt = Runtime(policy, prepare=PREP)
+    rt = Runtime(policy, prepare=PREP, localise=False)
     rng = np.random.default_rng(4)
     for i in range(3):
         lat, lon = proj.to_latlon(np.array(10.0 * i), np.array(0.0))

@@ -5,7 +5,8 @@ into samples: voxel coords (int16, at `voxel_size`), voxel features (mean point 
 reflectance, float16 by default), the lookahead labels y_0..y_{K-1} (float32), the maneuver code
 (int8, index into MANEUVERS: from the drive's maneuvers.txt, else from route and map,
 else from the curvature) and, when the drive has map.osm and route.json, the route map
-(uint8 [2, S, S]). Layout::
+(uint8 [2, S, S]), drawn at the position the LiDAR localises against the map (`data.localise`;
+`localise=False`: at the GPS fix). Layout::
 
     CACHE/cache.json                 the PrepareConfig it was built with
     CACHE/shards/<drive>-<j>/        one shard: up to shard_size consecutive samples of a drive
@@ -38,7 +39,8 @@ from lidarnav.data.augment import AugmentConfig, Augmenter
 from lidarnav.data.drive import MANEUVERS, BadFrameError, Drive, DriveError
 from lidarnav.data.labels import LabelConfig, derive_maneuvers, lookahead_labels
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
-from lidarnav.data.routemap import MapConfig, RouteMapper
+from lidarnav.data.localise import localise_drive
+from lidarnav.data.routemap import MapConfig, RouteMapper, match_to_route
 from lidarnav.sparse import sparse_collate
 
 log = logging.getLogger(__name__)
@@ -59,6 +61,8 @@ class PrepareConfig:
     feats_dtype: str = "float16"
     shard_size: int = 256
     turn_curvature: float = 1.0 / 30.0  # for drives with neither maneuvers.txt nor a map (derive_maneuvers)
+    # draw each map at the LiDAR-localised position (data.localise), else at the GPS fix
+    localise: bool = True
 
     def __post_init__(self) -> None:
         if self.feats_dtype not in ("float16", "float32"):
@@ -71,6 +75,8 @@ class PrepareConfig:
 
     @classmethod
     def from_json(cls, data: dict) -> PrepareConfig:
+        """The config a cache or checkpoint stored; those from before `localise` drew maps at the GPS fix."""
+        data = {"localise": False, **data}
         return cls(**{**data, "labels": LabelConfig(**data["labels"]), "map": MapConfig(**data["map"])})
 
 
@@ -92,7 +98,7 @@ def _open_config(out: Path, config: PrepareConfig) -> None:
     path = out / CONFIG_FILE
     if path.exists():
         found = json.loads(path.read_text())
-        if found != config.to_json():
+        if PrepareConfig.from_json(found) != config:
             raise ValueError(f"{out} was prepared with other settings ({found}); use a new --out or the same settings")
         return
     out.mkdir(parents=True, exist_ok=True)
@@ -102,17 +108,22 @@ def _open_config(out: Path, config: PrepareConfig) -> None:
 
 
 def _drive_plan(drive: Drive, config: PrepareConfig):
-    """Labelled frames and their labels, maneuver codes, route mapper and route progress (or None).
+    """Labelled frames and their labels, maneuver codes, route mapper, and the map positions
+    (localised or GPS fixes) and route progress of the labelled frames (the last three or None).
 
     Maneuvers come from the drive's maneuvers.txt, else from its route and map (turns at
     junctions), else from the curvature labels (derive_maneuvers).
     """
     oxts = drive.oxts
     labels = lookahead_labels(drive.oxts_timestamps, oxts["wz"], oxts["vf"], config.labels)
-    mapper = progress = None
+    mapper = positions = progress = None
     if drive.map_path is not None and drive.route is not None:
         mapper = RouteMapper(drive.map_path, drive.route, config.map)
-        progress = mapper.match(oxts["lat"][labels.frames], oxts["lon"][labels.frames])
+        positions = mapper.fixes(oxts["lat"], oxts["lon"])
+        if config.localise:
+            positions = localise_drive(drive, mapper.network, positions)
+        positions = positions[labels.frames]
+        progress = match_to_route(positions, mapper.route)
     else:
         log.warning("%s has no %s: its samples carry no route map (LiDAR-only models only)",
                     drive.name, "map.osm" if drive.map_path is None else "route.json")
@@ -123,12 +134,12 @@ def _drive_plan(drive: Drive, config: PrepareConfig):
         maneuvers = mapper.maneuvers(progress)
     else:
         maneuvers = derive_maneuvers(labels.y, config.turn_curvature)
-    return labels, maneuvers, mapper, progress
+    return labels, maneuvers, mapper, positions, progress
 
 
 def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareConfig, bar: tqdm) -> dict[str, np.ndarray]:
     """The arrays of one shard: the samples of label rows `rows`, bad frames reported and left out."""
-    labels, maneuvers, mapper, progress = plan
+    labels, maneuvers, mapper, positions, progress = plan
     row_of = {int(labels.frames[r]): r for r in rows}
     coords, feats, kept, maps = [], [], [], []
     for frame in drive.frames(labels.frames[rows]):
@@ -144,7 +155,7 @@ def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareCon
         feats.append(f.numpy().astype(config.feats_dtype))
         kept.append(r)
         if mapper is not None:
-            maps.append(mapper.render_frame(frame.oxts["lat"], frame.oxts["lon"], frame.oxts["yaw"], progress[r]))
+            maps.append(mapper.render_frame(positions[r], frame.oxts["yaw"], progress[r]))
         bar.update(1)
     bar.update(len(rows) - len(kept))
     arrays = {
@@ -313,6 +324,7 @@ def _prepare_command(args: argparse.Namespace) -> int:
         map=MapConfig(size=args.map_size, extent=args.map_extent),
         feats_dtype=args.feats_dtype,
         shard_size=args.shard_size,
+        localise=args.localise,
     )
     summary = prepare(args.drives, args.out, config)
     bad = sum(len(v) for v in summary["bad_frames"].values())
@@ -335,4 +347,6 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--map-extent", type=float, default=MapConfig.extent, help="metres the route map covers (default %(default)s)")
     p.add_argument("--feats-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--shard-size", type=int, default=256, help="samples per shard (default %(default)s)")
+    p.add_argument("--no-localise", dest="localise", action="store_false",
+                   help="draw route maps at the logged GPS fix instead of the LiDAR-localised position")
     p.set_defaults(func=_prepare_command)

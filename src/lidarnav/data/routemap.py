@@ -178,14 +178,15 @@ class RouteMapper:
         """Arc length (m) along the route of GPS fixes in driving order (see match_to_route)."""
         return match_to_route(self.fixes(lat, lon), self.route)
 
-    def render_frame(self, lat: float, lon: float, yaw: float, progress: float, behind: float = 20.0) -> np.ndarray:
-        """The map uint8 [2, size, size] of one fix (degrees), heading yaw (rad) and route progress (m).
+    def render_frame(self, position: np.ndarray, yaw: float, progress: float, behind: float = 20.0) -> np.ndarray:
+        """The map uint8 [2, size, size] at `position` (east, north m: the GPS fix or the localised
+        estimate, `lidarnav.data.localise`), heading yaw (rad) and route progress (m).
 
         The route channel shows the route from `behind` metres before the matched point onwards,
-        so the part already driven does not compete with the way ahead. A frame without a GPS
-        fix or heading gets a black map, as when GPS is lost.
+        so the part already driven does not compete with the way ahead. A frame without a
+        position or heading gets a black map, as when GPS is lost.
         """
-        p = self.fixes(lat, lon)[()]
+        p = np.asarray(position, dtype=np.float64)
         if not (np.isfinite(p).all() and np.isfinite(yaw)):
             return np.zeros((2, self.config.size, self.config.size), dtype=np.uint8)
         cut = progress - behind
@@ -194,6 +195,7 @@ class RouteMapper:
         return render_map(self.roads, route, p, float(yaw), self.config)
 
     def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-        """Maps uint8 [F, 2, size, size] for fixes in driving order (lat, lon degrees; yaw rad)."""
-        progress = self.match(lat, lon)
-        return np.stack([self.render_frame(*args) for args in zip(lat, lon, yaw, progress)])
+        """Maps uint8 [F, 2, size, size] at GPS fixes in driving order (lat, lon degrees; yaw rad)."""
+        fixes = self.fixes(lat, lon)
+        progress = match_to_route(fixes, self.route)
+        return np.stack([self.render_frame(*args) for args in zip(fixes, yaw, progress)])

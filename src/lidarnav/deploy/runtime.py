@@ -3,8 +3,9 @@
 `Runtime.step` is all a car (or the closed-loop simulator, which drives the same object) calls
 once per LiDAR frame. It prepares the scan exactly as `lidarnav prepare` did for training
 (`data.points.prepare_points` at the cache's voxel size and range filter), renders the
-heading-up route map around the GPS fix when the policy takes maps (`data.routemap`, the same
-renderer and the same in-order route matching as the cache), runs the policy on the batch of one,
+heading-up route map when the policy takes maps (`data.routemap`, the same renderer and the same
+in-order route matching as the cache) at the position the cache drew it at: the LiDAR-localised
+one (`data.localise`, the same filter stepped once per frame) or the GPS fix, runs the policy on the batch of one,
 advances the odometry EKF to get the travelled distance d, and feeds the fusion buffer keyed by d
 (Algorithm 1). It knows nothing of simulators or training.
 
@@ -25,6 +26,7 @@ import numpy as np
 import torch
 
 from lidarnav.data.dataset import PrepareConfig
+from lidarnav.data.localise import MapLocaliser, localiser_for
 from lidarnav.data.points import prepare_points
 from lidarnav.data.routemap import ROUTE_CHANNEL, RouteMapper, match_to_route
 from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
@@ -123,12 +125,14 @@ class Runtime:
     commands the fused control for the place the car reaches lead_s seconds on, at the wheel
     speed: the curvature labels are what the car drove, and the steering's latency and rate limit
     drive a command that much later (fusion.EvidentialFusion, `ahead`; capped at the last lookahead).
+    localise: draw the map at the LiDAR-localised position (True) or the GPS fix (False); default
+    the cache's setting, as the policy was trained.
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
                  odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False,
-                 lead_s: float = 0.0) -> None:
+                 lead_s: float = 0.0, localise: bool | None = None) -> None:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
@@ -140,6 +144,7 @@ class Runtime:
         self.show_route = show_route
         self.skip_repeated = skip_repeated
         self.lead_s = lead_s
+        self.localise = prepare.localise if localise is None else localise
         self._last_scan: np.ndarray | None = None
         config = getattr(policy, "config", None)
         k = getattr(config, "k", prepare.labels.k)
@@ -152,28 +157,39 @@ class Runtime:
         self.odometry = odometry if odometry is not None else OdometryEKF()
         self.last: StepInfo | None = None
         self._track: _RouteTrack | None = None
+        self._localiser: MapLocaliser | None = None
 
     def reset(self) -> None:
         """Forget the past (start-up, or after the safety driver handed back): fusion, EKF, route match."""
         self.fusion.reset()
         self.odometry.reset()
         self._track = None
+        if self._localiser is not None:
+            self._localiser.reset()  # the car was moved; what it learnt of the GPS error stays
         self.last = None
         self._last_scan = None
 
-    def _map(self, gps: GpsFix | None, route: RouteMapper | None) -> tuple[torch.Tensor, float | None]:
-        """The route map [1, 2, S, S] in [0, 1] (black without a fix) and the route progress."""
+    def _map(self, gps: GpsFix | None, route: RouteMapper | None, scan: np.ndarray,
+             odometry: Odometry) -> tuple[torch.Tensor, float | None]:
+        """The route map [1, 2, S, S] in [0, 1] (black without a position) and the route progress."""
         if route is None:
             raise ValueError("this policy takes route maps: step() needs a route")
         if self._track is None or self._track.mapper is not route:
             self._track = _RouteTrack(route)
+            self._localiser = localiser_for(route.network) if self.localise else None
+        heading = math.nan if gps is None else gps.heading
+        position = None
+        if gps is not None and all(math.isfinite(v) for v in (gps.lat, gps.lon)):
+            position = route.fixes(gps.lat, gps.lon)[()]
+        if self._localiser is not None:
+            position = self._localiser.step(odometry.t, odometry.speed, heading, position, scan)
         progress = self._track.progress
-        if gps is None or not all(math.isfinite(v) for v in (gps.lat, gps.lon, gps.heading)):
+        if position is None or not math.isfinite(heading):
             size = self.prepare.map.size
             image = np.zeros((2, size, size), np.uint8)  # GPS lost: what the cache renders then
         else:
-            progress = self._track.advance(route.fixes(gps.lat, gps.lon)[()])
-            image = route.render_frame(gps.lat, gps.lon, gps.heading, progress)
+            progress = self._track.advance(position)
+            image = route.render_frame(position, heading, progress)
             if not self.show_route:
                 image[ROUTE_CHANNEL] = 0
         return torch.from_numpy(image)[None].to(torch.float32) / 255.0, progress
@@ -196,7 +212,7 @@ class Runtime:
         cfg = self.prepare
         coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
         lidar = sparse_collate([coords], [feats])
-        maps, progress = self._map(gps, route) if self.uses_map else (None, None)
+        maps, progress = self._map(gps, route, scan, odometry) if self.uses_map else (None, None)
         x, nig = self.policy(lidar, maps)
         x = x.reshape(-1).double().numpy()
         nig_np = None if nig is None else tuple(p.reshape(-1).double().numpy() for p in nig)

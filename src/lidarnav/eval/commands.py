@@ -92,6 +92,7 @@ class Job:
     skip_repeated: bool = False  # Runtime's skip_repeated
     lead_s: float = 0.0  # Runtime's lead_s
     timing_sigma: float = 0.0  # the expert's (ExpertReference)
+    localise: bool | None = None  # Runtime's localise (None: as the checkpoint was trained)
 
     def key(self, lidar: LidarConfig) -> str:
         """What identifies a finished job in a journal: the scenario with all its settings, the
@@ -104,16 +105,17 @@ class Job:
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
                 f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
-                + (f" | lead {self.lead_s:g} s" if self.lead_s else ""))
+                + (f" | lead {self.lead_s:g} s" if self.lead_s else "")
+                + ("" if self.localise is None else f" | localise={self.localise}"))
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
                expert: bool, without_route: bool = False, skip_repeated: bool = False,
-               lead_s: float = 0.0, expert_timing: float = 0.0) -> list[Job]:
+               lead_s: float = 0.0, expert_timing: float = 0.0, localise: bool | None = None) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map;
-    skip_repeated, lead_s: the policies' runtimes' settings (Runtime); expert_timing: the
+    skip_repeated, lead_s, localise: the policies' runtimes' settings (Runtime); expert_timing: the
     expert's timing error (ExpertReference's timing_sigma).
     """
     controllers = []
@@ -123,7 +125,7 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [(str(ckpt), fusion, show, skip_repeated, lead_s) for show in routes]
+            controllers += [(str(ckpt), fusion, show, skip_repeated, lead_s, 0.0, localise) for show in routes]
     if expert:
         controllers.append((None, "n/a", True, False, 0.0, expert_timing))
     if not controllers:
@@ -146,9 +148,10 @@ class _Driver:
             self.policies[job.checkpoint] = load_policy(job.checkpoint)
         policy, prepare = self.policies[job.checkpoint]
         label = (f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
-                 f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}")
+                 f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}"
+                 f"{'' if job.localise is None else (' (map by LiDAR)' if job.localise else ' (map by GPS)')}")
         runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated,
-                          lead_s=job.lead_s)
+                          lead_s=job.lead_s, localise=job.localise)
         return PolicyController(runtime, label)
 
     def run(self, job: Job) -> list[dict]:
@@ -254,7 +257,8 @@ def _drive(args: argparse.Namespace) -> int:
             seen.add(s.name)
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
     jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert or args.expert_timing_error > 0,
-                      args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error)
+                      args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error,
+                      {"trained": None, "gps": False, "lidar": True}[args.map_position])
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -316,6 +320,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lead-s", type=float, default=0.0, metavar="S",
                    help="command the control predicted for where the car will be S seconds on, the steering's "
                         "delay (not the paper's; default %(default)s)")
+    p.add_argument("--map-position", choices=("trained", "gps", "lidar"), default="trained",
+                   help="draw the route map at the GPS fix or the LiDAR-localised position (default: as the "
+                        "checkpoint's cache drew it)")
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
