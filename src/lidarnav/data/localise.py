@@ -30,7 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lidarnav.data.routemap import metres_to_pixels
+from lidarnav.data.drive import Drive
+from lidarnav.data.osm import RoadNetwork
+from lidarnav.data.routemap import heading_up_pixels, metres_to_pixels, near_line
 
 
 @dataclass(frozen=True)
@@ -138,18 +140,14 @@ class RoadSurfaceRegistration:
 
         n = self.size + 2 * self.margin
         shape = (n, n)
-        c, s = math.cos(yaw), math.sin(yaw)
-        reach = n * self.config.cell_m * 0.75
         image = Image.new("L", shape, 0)
         draw = ImageDraw.Draw(image)
         for line, width in zip(self.roads, self.widths):
-            if len(line) < 2 or np.min(np.abs(line - position).max(axis=1)) > reach + np.abs(np.diff(line, axis=0)).max():
-                continue
-            d = line - position
-            rows, cols = metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, self.config.cell_m)
-            # PIL's pixel i spans [i, i + 1): its centre is at i + 0.5, ours at i
-            draw.line(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255,
-                      width=max(1, int(round(width / self.config.cell_m))), joint="curve")
+            if near_line(line, position, n * self.config.cell_m * 0.75):
+                rows, cols = heading_up_pixels(line, position, yaw, shape, self.config.cell_m)
+                # PIL's pixel i spans [i, i + 1): its centre is at i + 0.5, ours at i
+                draw.line(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255,
+                          width=max(1, int(round(width / self.config.cell_m))), joint="curve")
         return np.where(np.asarray(image) > 0, 1.0, -1.0)
 
     def measure(self, scan: np.ndarray, guess: np.ndarray, yaw: float) -> Registration | None:
@@ -266,13 +264,14 @@ class MapLocaliser:
         return self.position
 
 
-def localiser_for(network, config: LocaliserConfig = LocaliserConfig()) -> MapLocaliser:
+def localiser_for(network: RoadNetwork, config: LocaliserConfig = LocaliserConfig()) -> MapLocaliser:
     """A localiser registering scans to the carriageways of a `RoadNetwork` (osm.read_osm)."""
     roads = network.roads
     return MapLocaliser(RoadSurfaceRegistration([r.xy for r in roads], [r.width for r in roads], config), config)
 
 
-def localise_drive(drive, network, fixes: np.ndarray, config: LocaliserConfig = LocaliserConfig()) -> np.ndarray:
+def localise_drive(drive: Drive, network: RoadNetwork, fixes: np.ndarray,
+                   config: LocaliserConfig = LocaliserConfig()) -> np.ndarray:
     """Positions [len(drive), 2] (world m) of a logged drive's frames, from its GPS fixes [F, 2]
     (world m), OXTS forward speed and heading, and scans; NaN where a frame is unusable."""
     from tqdm import tqdm

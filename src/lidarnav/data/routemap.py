@@ -110,6 +110,21 @@ def route_turns(route: np.ndarray, junctions: np.ndarray, turn_angle: float = ma
     return np.unique(s[turn])
 
 
+def heading_up_pixels(xy: np.ndarray, position: np.ndarray, yaw: float, shape: tuple[int, int],
+                      resolution: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 2] (east, north m) -> fractional (row, col) of a heading-up image around
+    `position` facing `yaw` (rad from east, CCW)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = np.asarray(xy, dtype=np.float64) - position
+    return metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, resolution)
+
+
+def near_line(line: np.ndarray, position: np.ndarray, reach: float) -> bool:
+    """Whether a polyline [N, 2] may pass within `reach` (m, per axis) of `position`: some vertex
+    lies within reach plus its longest segment."""
+    return len(line) >= 2 and bool(np.min(np.abs(line - position).max(axis=1)) <= reach + np.abs(np.diff(line, axis=0)).max())
+
+
 def render_map(
     roads: Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
 ) -> np.ndarray:
@@ -120,28 +135,18 @@ def render_map(
     from PIL import Image, ImageDraw
 
     shape = (config.size, config.size)
-    c, s = math.cos(yaw), math.sin(yaw)
     reach = config.extent * 0.75  # beyond the image corners (extent / sqrt(2))
-
-    def pixels(xy: np.ndarray) -> list[tuple[float, float]]:
-        d = xy - position
-        rows, cols = metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, config.resolution)
-        return list(zip(cols.tolist(), rows.tolist()))
-
     out = np.zeros((2, *shape), dtype=np.uint8)
     for channel, lines, width in ((ROAD_CHANNEL, roads, config.road_width), (ROUTE_CHANNEL, [] if route is None else [route], config.route_width)):
         image = Image.new("L", (config.size, config.size), 0)
         draw = ImageDraw.Draw(image)
         px = 2 * max(0, round((width / config.resolution - 1) / 2)) + 1  # odd: centred on the line
         for line in lines:
-            if len(line) >= 2 and np.min(np.abs(line - position).max(axis=1)) <= reach + _longest_segment(line):
-                draw.line(pixels(line), fill=255, width=px, joint="curve")
+            if near_line(line, position, reach):
+                rows, cols = heading_up_pixels(line, position, yaw, shape, config.resolution)
+                draw.line(list(zip(cols.tolist(), rows.tolist())), fill=255, width=px, joint="curve")
         out[channel] = np.asarray(image)
     return out
-
-
-def _longest_segment(line: np.ndarray) -> float:
-    return float(np.abs(np.diff(line, axis=0)).max())
 
 
 class RouteMapper:
