@@ -195,3 +195,17 @@ def test_real_policy_and_checkpoint_round_trip(tmp_path):
     torch.save({"weights": 1}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="checkpoint"):
         Runtime(tmp_path / "bad.pt")
+
+
+def test_map_is_placed_by_the_localiser_which_a_reset_keeps(tmp_path):
+    route, proj = _straight_route(tmp_path)
+    policy = StandIn(uses_map=True)
+    rt = Runtime(policy, prepare=PREP)  # PrepareConfig's default: maps placed by the LiDAR
+    rng = np.random.default_rng(5)
+    lat, lon = proj.to_latlon(np.array(0.0), np.array(0.0))
+    rt.step(_scan(rng), Odometry(0.0, 10.0, 0.0), GpsFix(float(lat), float(lon), 0.0), route)
+    localiser = rt._localiser
+    assert localiser is not None and localiser.position is not None
+    rt.reset()  # the safety driver moved the car: the position restarts, the filter (and its GPS error) stays
+    assert rt._localiser is localiser and localiser.position is None
+    assert Runtime(policy, prepare=PREP, localise=False)._localiser is None

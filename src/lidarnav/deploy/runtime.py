@@ -158,6 +158,7 @@ class Runtime:
         self.last: StepInfo | None = None
         self._track: _RouteTrack | None = None
         self._localiser: MapLocaliser | None = None
+        self._localised_route: RouteMapper | None = None
 
     def reset(self) -> None:
         """Forget the past (start-up, or after the safety driver handed back): fusion, EKF, route match."""
@@ -176,7 +177,8 @@ class Runtime:
             raise ValueError("this policy takes route maps: step() needs a route")
         if self._track is None or self._track.mapper is not route:
             self._track = _RouteTrack(route)
-            self._localiser = localiser_for(route.network) if self.localise else None
+        if self.localise and self._localised_route is not route:  # one filter a route: a reset keeps it
+            self._localiser, self._localised_route = localiser_for(route.network), route
         heading = math.nan if gps is None else gps.heading
         position = None
         if gps is not None and all(math.isfinite(v) for v in (gps.lat, gps.lon)):
