@@ -179,10 +179,6 @@ class RouteMapper:
         turning = ((d <= before) & (d >= -after)).any(axis=1)
         return np.where(turning, MANEUVERS.index("turn"), MANEUVERS.index("lane_stable")).astype(np.int8)
 
-    def match(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
-        """Arc length (m) along the route of GPS fixes in driving order (see match_to_route)."""
-        return match_to_route(self.fixes(lat, lon), self.route)
-
     def render_frame(self, position: np.ndarray, yaw: float, progress: float, behind: float = 20.0) -> np.ndarray:
         """The map uint8 [2, size, size] at `position` (east, north m: the GPS fix or the localised
         estimate, `lidarnav.data.localise`), heading yaw (rad) and route progress (m).
