@@ -125,12 +125,13 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [(str(ckpt), fusion, show, skip_repeated, lead_s, 0.0, localise) for show in routes]
+            controllers += [dict(checkpoint=str(ckpt), fusion=fusion, show_route=show, skip_repeated=skip_repeated,
+                                 lead_s=lead_s, localise=localise) for show in routes]
     if expert:
-        controllers.append((None, "n/a", True, False, 0.0, expert_timing))
+        controllers.append(dict(checkpoint=None, timing_sigma=expert_timing))
     if not controllers:
         raise ValueError("nothing to drive: give --checkpoint and/or --expert")
-    return [Job(sc, *c) for sc in scenarios for c in controllers]
+    return [Job(sc, **c) for sc in scenarios for c in controllers]
 
 
 class _Driver:
