@@ -72,6 +72,36 @@ def test_right_turn_geometry_and_drivable_radius():
     assert path.curvature.min() < -0.05  # a right turn curves clockwise
 
 
+def _menger_curvature(xy):
+    """Signed curvature through each three consecutive points (the circle through them)."""
+    a, b, c = xy[:-2], xy[1:-1], xy[2:]
+    cross = (b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]
+    sides = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - b, axis=1) * np.linalg.norm(c - a, axis=1)
+    return 2.0 * cross / sides
+
+
+@pytest.mark.parametrize("turn_deg", [-150, -120, -90, -45, 45, 90, 120])
+def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
+    # Two 100 m roads meeting at node 0; the second leaves at turn_deg from the first's heading.
+    out = np.radians(turn_deg)
+    t = np.linspace(0, 100, 11)[:, None]
+    west = np.hstack([t - 100.0, 0.0 * t])
+    onward = t * np.array([[math.cos(out), math.sin(out)]])
+    roads = [_road(1, [1] + list(range(101, 110)) + [0], west),
+             _road(2, [0] + list(range(201, 210)) + [2], onward)]
+    graph = RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
+    path = lane_path(graph, [1, 0, 2])
+    kappa = _menger_curvature(path.xy)
+    limit = VehicleParams().max_curvature
+    assert np.abs(kappa).max() < 0.85 * limit  # unsmoothed: the path itself, not its average
+    assert np.abs(kappa).max() > 0.03
+    assert np.sign(kappa[np.argmax(np.abs(kappa))]) == np.sign(turn_deg)
+    # no step anywhere: at the 3.4 m/s of a 0.16 1/m turn the wheel changes the curvature by
+    # up to 0.066 1/m per metre (0.6 rad/s over a 2.7 m wheelbase); the path's samples are 0.5 m
+    assert np.abs(np.diff(kappa)).max() < 0.03
+    assert np.unwrap(path.heading)[-1] - path.heading[0] == pytest.approx(out, abs=0.02)
+
+
 def test_expert_follows_a_straight_lane_with_an_inexact_hand():
     path = lane_path(_cross(), [1, 0, 2])
     log = _drive(path, seed=1)

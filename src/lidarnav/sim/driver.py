@@ -2,15 +2,15 @@
 
 A route is a walk over `RoadNetwork.graph()` nodes. `lane_path` turns it into the path the
 expert drives: each road's centre line shifted right to the middle of the right lane (two-way
-roads; one-way roads are driven on their centre), joined at each junction by a smooth cubic
-Hermite curve between points `corner_m` back and ahead of it, so turns have a radius a car can
-drive. The expert is a pure-pursuit controller aiming at the lane centre whose steering carries
-an Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre
-and the expert steers it back, so the logged curvature holds the recoveries a policy must learn.
-(A disturbance of the pursuit *target* instead would make the car follow an unobservable offset
-path: its labels carry almost no centring signal, and a policy trained on them ignores lateral
-offset.) The speed follows a profile that slows for the path's curvature (lateral-acceleration
-limit, braking ahead).
+roads; one-way roads are driven on their centre), joined at each junction by a quintic curve
+between points `corner_m` back and ahead of it whose curvature rises from zero and falls back
+to zero (see `_bridge`), so a car can drive it. The expert is a pure-pursuit controller aiming
+at the lane centre whose steering carries an Ornstein-Uhlenbeck disturbance (a human's hand is
+not exact): the car drifts off the centre and the expert steers it back, so the logged
+curvature holds the recoveries a policy must learn. (A disturbance of the pursuit *target*
+instead would make the car follow an unobservable offset path: its labels carry almost no
+centring signal, and a policy trained on them ignores lateral offset.) The speed follows a
+profile that slows for the path's curvature (lateral-acceleration limit, braking ahead).
 
 Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
 before to `turn_after` m after a junction where the route turns by more than `turn_angle`;
@@ -124,14 +124,42 @@ def _direction(xy: np.ndarray, at_end: bool, span: float = 10.0) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
-def _hermite(p0, d0, p1, d1, step: float) -> np.ndarray:
-    """Cubic Hermite curve from p0 (direction d0) to p1 (direction d1), tangents scaled by the chord."""
+_TANGENTS = np.linspace(0.6, 2.0, 29)  # bridge tangent lengths tried, in chords
+_RAMP_M = 1.0  # a bridge's cost: its peak curvature + this x its steepest curvature change
+
+
+def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
+    """Interior points of a G2 bridge from p0 (direction d0) to p1 (direction d1).
+
+    A quintic Hermite curve with zero second derivative at both ends: its curvature is zero
+    where it meets the straight lanes and rises smoothly to a peak, as a clothoid's does, so a
+    car with a finite steering rate can follow it. (A cubic Hermite jumps to its highest
+    curvature at the ends: 0.22 1/m into a right-angle right turn, beyond the car's 0.2.) The
+    tangent length is the one of `_TANGENTS` (x chord) that keeps both the peak curvature and
+    its steepest change low.
+    """
     chord = float(np.linalg.norm(p1 - p0))
-    n = max(int(math.ceil(1.5 * chord / step)), 2)
-    t = np.linspace(0.0, 1.0, n + 1)[1:-1, None]
-    h00, h10 = 2 * t ** 3 - 3 * t ** 2 + 1, t ** 3 - 2 * t ** 2 + t
-    h01, h11 = -2 * t ** 3 + 3 * t ** 2, t ** 3 - t ** 2
-    return h00 * p0 + h10 * chord * d0 + h01 * p1 + h11 * chord * d1
+    # dense, so that resampling the path at `step` by straight segments keeps the curvature
+    n = max(int(math.ceil(6.0 * chord / step)), 2)
+    t = np.linspace(0.0, 1.0, n + 1)[:, None]
+    t2, t3, t4, t5 = t ** 2, t ** 3, t ** 4, t ** 5
+    # basis of p0 (h0), chord-scaled d0 (g0) and d1 (g1); p1's is 1 - h0
+    h0 = (1 - 10 * t3 + 15 * t4 - 6 * t5, -30 * t2 + 60 * t3 - 30 * t4, -60 * t + 180 * t2 - 120 * t3)
+    g0 = (t - 6 * t3 + 8 * t4 - 3 * t5, 1 - 18 * t2 + 32 * t3 - 15 * t4, -36 * t + 96 * t2 - 60 * t3)
+    g1 = (-4 * t3 + 7 * t4 - 3 * t5, -12 * t2 + 28 * t3 - 15 * t4, -24 * t + 84 * t2 - 60 * t3)
+
+    def curve(k: int, tangent: float) -> np.ndarray:  # k-th derivative
+        return (h0[k] * p0 + (float(k == 0) - h0[k]) * p1
+                + tangent * chord * (g0[k] * d0 + g1[k] * d1))
+
+    def cost(tangent: float) -> float:
+        v, a = curve(1, tangent), curve(2, tangent)
+        speed = np.maximum(np.linalg.norm(v, axis=1), 1e-9)
+        kappa = (v[:, 0] * a[:, 1] - v[:, 1] * a[:, 0]) / speed ** 3
+        slope = np.gradient(kappa, t[:, 0]) / speed  # d kappa / d s
+        return float(np.abs(kappa).max() + _RAMP_M * np.abs(slope).max())
+
+    return curve(0, min(_TANGENTS, key=cost))[1:-1]
 
 
 def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -154,8 +182,9 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     """The right-lane path of a route given as graph nodes; see the module docstring.
 
     At a junction each road is cut `corner_m` m (at most 40 % of its length) from the node, and
-    the gap is bridged by a Hermite curve; a sharper turn gets a longer bridge (corner_m scales
-    with tan(turn / 2), so the turn radius stays about corner_m).
+    the gap is bridged by `_bridge`; a sharper turn gets a longer bridge (corner_m scales
+    with tan(turn / 2), so the turn radius stays about corner_m, on the inside lane of a right
+    turn too).
     """
     if len(nodes) < 2:
         raise ValueError("a route needs at least two nodes")
@@ -163,7 +192,10 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in edges]
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
     turns = [_turn(a, b) for a, b in zip(edges[:-1], edges[1:])]
-    cut = [corner_m * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t in turns]
+    # a right turn's lane lies inside the corner: cut further back, so that it keeps the radius
+    inside = [0.5 * (lane_offset(a) + lane_offset(b)) if t < 0 else 0.0
+              for a, b, t in zip(edges[:-1], edges[1:], turns)]
+    cut = [(corner_m + d) * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t, d in zip(turns, inside)]
     pieces, centre, junctions = [], [], []
     for i, lane in enumerate(lanes):
         start = min(cut[i - 1], 0.4 * lengths[i]) if i > 0 else 0.0
@@ -173,8 +205,8 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
         piece = _cut(lane, start * scale, end * scale)
         if pieces:
             prev = pieces[-1]
-            bridge = _hermite(prev[-1], _direction(prev, True, 2.0), piece[0],
-                              _direction(piece, False, 2.0), step)
+            bridge = _bridge(prev[-1], _direction(prev, True, 2.0), piece[0],
+                             _direction(piece, False, 2.0), step)
             pieces.append(bridge)
         pieces.append(piece)
         centre.append(edges[i]["geometry"] if i == 0 else edges[i]["geometry"][1:])
