@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from lidarnav.data.augment import AugmentConfig
+from lidarnav.data import dataset
 from lidarnav.data.dataset import PrepareConfig, SampleCache, collate, prepare
 from lidarnav.data.drive import Drive, DriveWriter
 from lidarnav.data.labels import LabelConfig, lookahead_labels
@@ -87,7 +88,7 @@ def test_samples_equal_a_direct_computation(cache):
     assert list(bad_list) == [str(BAD)]
 
 
-def test_resume_keeps_whole_shards_and_checks_settings(cache, tmp_path):
+def test_resume_keeps_whole_shards_and_checks_settings(cache, tmp_path, monkeypatch):
     drive_path, root, summary = cache
     copy = tmp_path / "cache"
     shutil.copytree(root, copy)
@@ -95,9 +96,16 @@ def test_resume_keeps_whole_shards_and_checks_settings(cache, tmp_path):
     assert len(shards) == summary["shards_written"] >= 3
     shutil.rmtree(shards[1])  # as if the run had been killed while writing it
     (copy / "shards" / ".drive_a-00001.tmp").mkdir()
+    # the localised track is kept: a rerun does not localise (read every scan) again
+    assert np.load(copy / "tracks" / "drive_a.npy").shape == (N, 2)
+    monkeypatch.setattr(dataset, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
     again = prepare([drive_path], copy, CONFIG)
     assert again["shards_written"] == 1 and again["shards_kept"] == len(shards) - 1
     assert again["samples"] == summary["samples"] and len(SampleCache(copy)) == summary["samples"]
+    for name in ("coords", "map", "y"):  # the shard written again is the one that was lost
+        np.testing.assert_array_equal(np.load(shards[1] / f"{name}.npy"),
+                                      np.load(root / "shards" / shards[1].name / f"{name}.npy"))
+    monkeypatch.undo()
     with pytest.raises(ValueError, match="other settings"):
         prepare([drive_path], copy, PrepareConfig(voxel_size=0.4, shard_size=8))
     # a cache from before the localised maps drew them at the GPS fix: it resumes as that

@@ -15,9 +15,11 @@ else from the curvature) and, when the drive has map.osm and route.json, the rou
         y.npy maneuver.npy frame.npy [n, K], [n], [n]
         map.npy                      uint8 [n, 2, S, S], only for drives with a map
         bad_frames.json              frames of the shard's range reported and skipped
+    CACHE/tracks/<drive>.npy         float64 [frames, 2]: every frame's localised position (world
+                                     m, NaN where unusable), for a rerun
 
-A shard is written in a temporary folder and renamed into place, so a killed run leaves only
-whole shards, and a rerun skips them (resumable). `SampleCache` memory-maps the shards.
+A shard or track is written under a temporary name and renamed into place, so a killed run
+leaves only whole ones, and a rerun skips them (resumable). `SampleCache` memory-maps the shards.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ log = logging.getLogger(__name__)
 
 CONFIG_FILE = "cache.json"
 SHARDS = "shards"
+TRACKS = "tracks"
 _INT16 = np.iinfo(np.int16)
 
 
@@ -107,7 +110,25 @@ def _open_config(out: Path, config: PrepareConfig) -> None:
     os.replace(tmp, path)
 
 
-def _drive_plan(drive: Drive, config: PrepareConfig):
+def _localised_track(drive: Drive, network, fixes: np.ndarray, tracks: Path) -> np.ndarray:
+    """`localise_drive` of the drive, kept in `tracks` so that a rerun does not localise again
+    (it reads every scan)."""
+    path = tracks / f"{drive.name}.npy"
+    if path.exists():
+        track = np.load(path)
+        if track.shape == fixes.shape:
+            return track
+        log.warning("%s does not fit %s's %d frames: localising again", path, drive.name, len(fixes))
+    track = localise_drive(drive, network, fixes)
+    tracks.mkdir(exist_ok=True)
+    tmp = path.with_name("." + path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.save(f, track)
+    os.replace(tmp, path)
+    return track
+
+
+def _drive_plan(drive: Drive, config: PrepareConfig, tracks: Path):
     """Labelled frames and their labels, maneuver codes, route mapper, and the map positions
     (localised or GPS fixes) and route progress of the labelled frames (the last three or None).
 
@@ -121,7 +142,7 @@ def _drive_plan(drive: Drive, config: PrepareConfig):
         mapper = RouteMapper(drive.map_path, drive.route, config.map)
         positions = mapper.fixes(oxts["lat"], oxts["lon"])
         if config.localise:
-            positions = localise_drive(drive, mapper.network, positions)
+            positions = _localised_track(drive, mapper.network, positions, tracks)
         positions = positions[labels.frames]
         progress = match_to_route(positions, mapper.route)
     else:
@@ -191,7 +212,7 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
             drive = Drive(path)
             if not drive.has_scans:
                 raise DriveError(f"{drive.path} has no scans (velodyne_points/data missing)")
-            plans.append((drive, _drive_plan(drive, config)))
+            plans.append((drive, _drive_plan(drive, config, out / TRACKS)))
         except DriveError as err:
             log.error("skipping drive %s: %s", path, err)
             summary["skipped_drives"][Path(path).name] = str(err)
