@@ -25,6 +25,7 @@ leaves only whole ones, and a rerun skips them (resumable). `SampleCache` memory
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import logging
 import os
@@ -43,6 +44,7 @@ from lidarnav.data.labels import LabelConfig, derive_maneuvers, lookahead_labels
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
 from lidarnav.data.localise import localise_drive
 from lidarnav.data.routemap import MapConfig, RouteMapper, match_to_route
+from lidarnav.files import write_atomic
 from lidarnav.sparse import sparse_collate
 
 log = logging.getLogger(__name__)
@@ -104,10 +106,7 @@ def _open_config(out: Path, config: PrepareConfig) -> None:
         if PrepareConfig.from_json(found) != config:
             raise ValueError(f"{out} was prepared with other settings ({found}); use a new --out or the same settings")
         return
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(CONFIG_FILE + ".tmp")
-    tmp.write_text(json.dumps(config.to_json(), indent=1))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(config.to_json(), indent=1))
 
 
 def _localised_track(drive: Drive, network, fixes: np.ndarray, tracks: Path) -> np.ndarray:
@@ -120,11 +119,9 @@ def _localised_track(drive: Drive, network, fixes: np.ndarray, tracks: Path) -> 
             return track
         log.warning("%s does not fit %s's %d frames: localising again", path, drive.name, len(fixes))
     track = localise_drive(drive, network, fixes)
-    tracks.mkdir(exist_ok=True)
-    tmp = path.with_name("." + path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.save(f, track)
-    os.replace(tmp, path)
+    buffer = io.BytesIO()
+    np.save(buffer, track)
+    write_atomic(path, buffer.getvalue())
     return track
 
 
