@@ -2,9 +2,9 @@
 
 A route is a walk over `RoadNetwork.graph()` nodes. `lane_path` turns it into the path the
 expert drives: each road's centre line shifted right to the middle of the right lane (two-way
-roads; one-way roads are driven on their centre), joined at each junction by a quintic curve
-between points `corner_m` back and ahead of it whose curvature rises from zero and falls back
-to zero (see `_bridge`), so a car can drive it. The expert is a pure-pursuit controller aiming
+roads; one-way roads are driven on their centre), joined at each junction by a transition curve
+(clothoid-arc-clothoid, or a quintic for an S-bend) between points `corner_m` back and ahead of
+it whose curvature rises from zero and falls back to zero (see `_bridge`), so a car can drive it. The expert is a pure-pursuit controller aiming
 at the lane centre whose steering carries an Ornstein-Uhlenbeck disturbance (a human's hand is
 not exact): the car drifts off the centre and the expert steers it back, so the logged
 curvature holds the recoveries a policy must learn. (A disturbance of the pursuit *target*
@@ -124,22 +124,16 @@ def _direction(xy: np.ndarray, at_end: bool, span: float = 10.0) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
-_TANGENTS = np.linspace(0.6, 2.0, 29)  # bridge tangent lengths tried, in chords
+_TANGENTS = np.linspace(0.6, 2.0, 29)  # quintic tangent lengths tried, in chords
+_RAMP_SHARES = np.linspace(0.2, 1.0, 17)  # shares of a turn taken in its spiral ramps, tried
 _RAMP_M = 1.0  # a bridge's cost: its peak curvature + this x its steepest curvature change
 
 
-def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
-    """Interior points of a G2 bridge from p0 (direction d0) to p1 (direction d1).
-
-    A quintic Hermite curve with zero second derivative at both ends: its curvature is zero
-    where it meets the straight lanes and rises smoothly to a peak, as a clothoid's does, so a
-    car with a finite steering rate can follow it. (A cubic Hermite jumps to its highest
-    curvature at the ends: 0.22 1/m into a right-angle right turn, beyond the car's 0.2.) The
-    tangent length is the one of `_TANGENTS` (x chord) that keeps both the peak curvature and
-    its steepest change low.
-    """
+def _quintic_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float]:
+    """A quintic Hermite curve from p0 (direction d0) to p1 (direction d1) with zero second
+    derivative at both ends, and its cost; points p0 to p1, dense enough that resampling the
+    path at `step` by straight segments keeps the curvature. Any end geometry (an S-bend too)."""
     chord = float(np.linalg.norm(p1 - p0))
-    # dense, so that resampling the path at `step` by straight segments keeps the curvature
     n = max(int(math.ceil(6.0 * chord / step)), 2)
     t = np.linspace(0.0, 1.0, n + 1)[:, None]
     t2, t3, t4, t5 = t ** 2, t ** 3, t ** 4, t ** 5
@@ -159,7 +153,68 @@ def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
         slope = np.gradient(kappa, t[:, 0]) / speed  # d kappa / d s
         return float(np.abs(kappa).max() + _RAMP_M * np.abs(slope).max())
 
-    return curve(0, min(_TANGENTS, key=cost))[1:-1]
+    best = min(_TANGENTS, key=cost)
+    return curve(0, best), cost(best)
+
+
+def _unit_spiral_turn(turn: float, share: float, n: int) -> tuple[np.ndarray, float]:
+    """A left spiral-arc-spiral of peak curvature 1 turning by turn rad (> 0), its ramps taking
+    `share` of it: n + 1 points from the origin heading +x, and its tangent length (start to the
+    crossing of its end tangents; the curve is symmetric)."""
+    ramp = share * turn  # each ramp's length: the curvature rises 0 -> 1 and turns it ramp / 2
+    s = np.linspace(0.0, turn + ramp, n + 1)
+    kappa = np.minimum.reduce([s / ramp, np.ones_like(s), (s[-1] - s) / ramp])
+    ds = np.diff(s)
+    heading = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+    xy = np.zeros((n + 1, 2))
+    xy[1:, 0] = np.cumsum(0.5 * (np.cos(heading[1:]) + np.cos(heading[:-1])) * ds)
+    xy[1:, 1] = np.cumsum(0.5 * (np.sin(heading[1:]) + np.sin(heading[:-1])) * ds)
+    return xy, float(xy[-1, 0] - xy[-1, 1] * math.cos(turn) / math.sin(turn))
+
+
+def _spiral_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float] | None:
+    """A clothoid-arc-clothoid turn (the road designer's transition curve: the curvature ramps
+    linearly with arc length, holds, ramps back) from p0 (direction d0) to p1 (direction d1), and
+    its cost; None where the lanes' lines do not cross ahead of p0 and behind p1 (an S-bend).
+    The turn is symmetric on the shorter tangent, the longer one continues straight."""
+    turn = math.atan2(d0[0] * d1[1] - d0[1] * d1[0], float(d0 @ d1))
+    if not math.radians(1.0) < abs(turn) < math.radians(170.0):
+        return None
+    ahead, behind = np.linalg.solve(np.stack([d0, d1], axis=1), p1 - p0)  # corner = p0 + ahead d0 = p1 - behind d1
+    tangent = min(ahead, behind)
+    if tangent <= 0.0:
+        return None
+
+    def peak(share: float) -> float:  # of the turn scaled to this tangent
+        return _unit_spiral_turn(abs(turn), share, 256)[1] / tangent
+
+    def cost(share: float) -> float:  # slope: the peak reached over the ramp's scaled length
+        return peak(share) + _RAMP_M * peak(share) ** 2 / (share * abs(turn))
+
+    share = min(_RAMP_SHARES, key=cost)
+    radius = 1.0 / peak(share)
+    n = max(int(math.ceil(6.0 * radius * abs(turn) * (1 + share) / step)), 2)
+    unit, _ = _unit_spiral_turn(abs(turn), share, n)
+    left = np.array([-d0[1], d0[0]]) * math.copysign(1.0, turn)
+    corner = p0 + ahead * d0
+    start = corner - tangent * d0
+    turn_xy = start + radius * (unit[:, :1] * d0 + unit[:, 1:] * left)
+    return np.vstack([p0, turn_xy, p1]), cost(share)
+
+
+def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
+    """Interior points of a G2 bridge from p0 (direction d0) to p1 (direction d1).
+
+    Its curvature is zero where it meets the straight lanes and rises continuously to its peak,
+    so a car with a finite steering rate can follow it. (A cubic Hermite jumps to its highest
+    curvature at the ends: 0.22 1/m into a right-angle right turn, beyond the car's 0.2.) Of a
+    clothoid-arc-clothoid turn and a quintic, the one of least peak curvature + `_RAMP_M` x its
+    steepest change: the spiral keeps a sharp turn's peak lowest (0.145 against the quintic's
+    0.19 1/m at 145 deg, which puts a long turn into its middle), the quintic bridges S-bends.
+    """
+    candidates = [b for b in (_spiral_bridge(p0, d0, p1, d1, step), _quintic_bridge(p0, d0, p1, d1, step))
+                  if b is not None]
+    return min(candidates, key=lambda b: b[1])[0][1:-1]
 
 
 def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
