@@ -2,9 +2,10 @@ import math
 
 import numpy as np
 import pytest
+import scipy.special
 
 from lidarnav.data.osm import LocalProjection, Road, RoadNetwork
-from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
+from lidarnav.sim.driver import DriverParams, ExpertDriver, _spiral_bridge, _unit_spiral_turn, lane_path, random_route
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 
 WIDTH = 7.0
@@ -100,6 +101,43 @@ def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
     # up to 0.066 1/m per metre (0.6 rad/s over a 2.7 m wheelbase); the path's samples are 0.5 m
     assert np.abs(np.diff(kappa)).max() < 0.03
     assert np.unwrap(path.heading)[-1] - path.heading[0] == pytest.approx(out, abs=0.02)
+
+
+@pytest.mark.parametrize("turn_deg, share", [(30, 1.0), (90, 0.5), (145, 0.3), (145, 0.8)])
+def test_spiral_turn_has_the_road_designers_tangent_length(turn_deg, share):
+    # The textbook setting-out of a symmetric clothoid-arc-clothoid of radius 1 with ramps of
+    # length L: the clothoid's end from the Fresnel integrals, the arc's shift p and the
+    # tangent's extension m; tangent length (1 + p) tan(turn / 2) + m.
+    turn = math.radians(turn_deg)
+    ramp = share * turn
+    fresnel_s, fresnel_c = scipy.special.fresnel(math.sqrt(ramp / math.pi))
+    x, y = math.sqrt(math.pi * ramp) * fresnel_c, math.sqrt(math.pi * ramp) * fresnel_s
+    tau = ramp / 2.0  # the ramp's heading change
+    shift, extension = y - (1.0 - math.cos(tau)), x - math.sin(tau)
+    xy, tangent = _unit_spiral_turn(turn, share, 20000)
+    assert tangent == pytest.approx((1.0 + shift) * math.tan(turn / 2.0) + extension, rel=1e-6)
+    assert np.hypot(*(xy[-1] - [tangent, 0.0])) == pytest.approx(tangent, rel=1e-6)  # symmetric
+    end = xy[-1] - xy[-2]
+    assert math.atan2(end[1], end[0]) == pytest.approx(turn, abs=1e-3)
+
+
+def test_spiral_bridge_meets_the_lanes_and_runs_straight_on_the_longer_side():
+    # A 145 deg right turn whose lanes end 22 m before and 30 m after the corner.
+    turn = math.radians(-145.0)
+    d0, d1 = np.array([1.0, 0.0]), np.array([math.cos(turn), math.sin(turn)])
+    corner = np.array([22.0, 0.0])
+    p0, p1 = np.zeros(2), corner + 30.0 * d1
+    xy, _ = _spiral_bridge(p0, d0, p1, d1, 0.5)
+    assert np.allclose(xy[0], p0) and np.allclose(xy[-1], p1)
+    heading = np.unwrap(np.arctan2(*np.diff(xy, axis=0)[:, ::-1].T))
+    assert heading[0] == pytest.approx(0.0, abs=1e-3)
+    assert heading[-1] == pytest.approx(turn, abs=1e-3)
+    assert (np.diff(heading) <= 1e-9).all()  # one way round
+    # the last 8 m run along the outgoing lane: the turn is symmetric on the shorter tangent
+    assert np.allclose(xy[-2], corner + 22.0 * d1, atol=1e-3)
+    kappa = _menger_curvature(xy[:-1])
+    assert abs(kappa[0]) < 0.005 and abs(kappa[-1]) < 0.005
+    assert _spiral_bridge(p0, d0, p0 + [10.0, 3.0], d0, 0.5) is None  # no turn: the quintic's
 
 
 def test_expert_follows_a_straight_lane_with_an_inexact_hand():

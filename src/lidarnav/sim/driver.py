@@ -199,7 +199,8 @@ def _spiral_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float] | No
     corner = p0 + ahead * d0
     start = corner - tangent * d0
     turn_xy = start + radius * (unit[:, :1] * d0 + unit[:, 1:] * left)
-    return np.vstack([p0, turn_xy, p1]), cost(share)
+    before, after = [p0] if ahead > tangent else [], [p1] if behind > tangent else []  # the straight
+    return np.vstack(before + [turn_xy] + after), cost(share)
 
 
 def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
