@@ -4,9 +4,9 @@ A route is a walk over `RoadNetwork.graph()` nodes. `lane_path` turns it into th
 expert drives: each road's centre line shifted right to the middle of the right lane (two-way
 roads; one-way roads are driven on their centre), joined at each junction by a transition curve
 (clothoid-arc-clothoid, or a quintic for an S-bend) between points `corner_m` back and ahead of
-it whose curvature rises from zero and falls back to zero (see `_bridge`), so a car can drive it. The expert is a pure-pursuit controller aiming
-at the lane centre whose steering carries an Ornstein-Uhlenbeck disturbance (a human's hand is
-not exact): the car drifts off the centre and the expert steers it back, so the logged
+it whose curvature rises from zero and falls back to zero (see `_bridge`), so a car can drive
+it. The expert is a pure-pursuit controller aiming at the lane centre whose steering carries an
+Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre and the expert steers it back, so the logged
 curvature holds the recoveries a policy must learn. (A disturbance of the pursuit *target*
 instead would make the car follow an unobservable offset path: its labels carry almost no
 centring signal, and a policy trained on them ignores lateral offset.) The speed follows a
@@ -180,7 +180,8 @@ def _spiral_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float] | No
     turn = math.atan2(d0[0] * d1[1] - d0[1] * d1[0], float(d0 @ d1))
     if not math.radians(1.0) < abs(turn) < math.radians(170.0):
         return None
-    ahead, behind = np.linalg.solve(np.stack([d0, d1], axis=1), p1 - p0)  # corner = p0 + ahead d0 = p1 - behind d1
+    # the corner where the lanes' lines cross: p0 + ahead d0 = p1 - behind d1
+    ahead, behind = np.linalg.solve(np.stack([d0, d1], axis=1), p1 - p0)
     tangent = min(ahead, behind)
     if tangent <= 0.0:
         return None
