@@ -6,10 +6,11 @@ roads; one-way roads are driven on their centre), joined at each junction by a t
 (clothoid-arc-clothoid, or a quintic for an S-bend) between points `corner_m` back and ahead of
 it whose curvature rises from zero and falls back to zero (see `_bridge`), so a car can drive
 it. The expert is a pure-pursuit controller aiming at the lane centre whose steering carries an
-Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre and the expert steers it back, so the logged
-curvature holds the recoveries a policy must learn. (A disturbance of the pursuit *target*
-instead would make the car follow an unobservable offset path: its labels carry almost no
-centring signal, and a policy trained on them ignores lateral offset.) The speed follows a
+Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre and
+the expert steers it back, so the logged curvature holds the recoveries a policy must learn. (A
+disturbance of the pursuit *target* instead would make the car follow an unobservable offset
+path: its labels carry almost no centring signal, and a policy trained on them ignores lateral
+offset.) The speed follows a
 profile that slows for the path's curvature (lateral-acceleration limit, braking ahead).
 
 Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
