@@ -45,13 +45,14 @@ class Constant:
     label = "constant"
 
     def __init__(self, kappa):
-        self.kappa, self.resets = kappa, 0
+        self.kappa, self.resets, self.moves = kappa, 0, []
 
     def begin(self, route, path):
         pass
 
-    def reset(self):
+    def reset(self, moved=None):
         self.resets += 1
+        self.moves.append(moved)
 
     def control(self, frame):
         return self.kappa
@@ -97,10 +98,13 @@ def test_safety_driver_puts_the_car_back_on_the_centre_line(town, path):
     ctrl = Constant(0.05)  # a 20 m circle: leaves the lane within a few metres
     ep = run_episode(town, path, ctrl, seed=0, config=LoopConfig(faults=None), distance_m=80.0)
     assert len(ep.interventions) >= 3 and ctrl.resets == len(ep.interventions)
-    for t, s, *_ in ep.interventions:
+    for (t, s, x, y), moved in zip(ep.interventions, ctrl.moves):
         i = int(np.flatnonzero(np.isclose(ep.t, t))[0])
         assert ep.offset[i] == 0.0 and ep.heading_error[i] == 0.0
         assert abs(ep.offset[i - 1]) <= 1.0 and abs(ep.heading_error[i - 1]) <= math.pi / 10
+        # the controller is told the move: from where the car was taken to where it was put back
+        assert np.allclose([x, y] + moved, [ep.x[i], ep.y[i]])
+        assert 1.0 < np.hypot(*moved) < 2.0  # the car was just outside the 1 m band
     # the loop went on to the end of the distance despite the interventions
     assert ep.s[-1] > ep.s[0] + 75.0
     stop = run_episode(town, path, Constant(0.05), seed=0,

@@ -182,7 +182,8 @@ class MapLocaliser:
 
     Call `step` once per frame, in time order, with what arrived; `position` is the estimate of p
     to draw the map at. `reset` forgets the position (the car was moved, as by a safety driver)
-    but keeps what it learnt of the GPS error.
+    but keeps what it learnt of the GPS error; told how far the car was moved, it carries the
+    position along instead.
     """
 
     def __init__(self, registration: RoadSurfaceRegistration | None, config: LocaliserConfig = LocaliserConfig()):
@@ -198,7 +199,14 @@ class MapLocaliser:
     def position(self) -> np.ndarray | None:
         return None if self.state is None else self.state[:2].copy()
 
-    def reset(self) -> None:
+    def reset(self, moved: np.ndarray | None = None) -> None:
+        """The car was moved: by `moved` (world m, as its odometry logged the move), or unknown."""
+        if self.state is not None and moved is not None:
+            moved = np.asarray(moved, dtype=np.float64)
+            self.state[:2] += moved
+            self.cov[:2, :2] += np.eye(2) * (self.config.odometry_error * float(np.linalg.norm(moved))) ** 2
+            self.last = None
+            return
         if self.state is not None:
             self._gps_prior = (self.state[2:].copy(), self.cov[2:, 2:].copy())
         self.state, self.cov, self._t, self.last = None, None, None, None

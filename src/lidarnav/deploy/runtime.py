@@ -160,13 +160,19 @@ class Runtime:
         self._localiser: MapLocaliser | None = None
         self._localised_route: RouteMapper | None = None
 
-    def reset(self) -> None:
-        """Forget the past (start-up, or after the safety driver handed back): fusion, EKF, route match."""
+    def reset(self, moved: np.ndarray | None = None) -> None:
+        """Forget the past (start-up, or after the safety driver handed back): fusion, EKF, route match.
+
+        moved: how far (world m, east / north) a takeover moved the car, as its odometry logged the
+        human's drive; the map localiser, the car's and not the policy's, carries its position
+        along. Without it the localiser starts again from the next GPS fix (what it learnt of the
+        GPS error stays).
+        """
         self.fusion.reset()
         self.odometry.reset()
         self._track = None
         if self._localiser is not None:
-            self._localiser.reset()  # the car was moved; what it learnt of the GPS error stays
+            self._localiser.reset(moved)
         self.last = None
         self._last_scan = None
 

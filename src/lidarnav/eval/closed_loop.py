@@ -6,8 +6,9 @@ GPS/INS fix of the OXTS packet. The controller turns them into a curvature comma
 speed follows the route's curvature speed profile (the policy steers only, as in the paper).
 The safety driver watches the car: when it is more than `max_offset` m from the lane centre or
 heads off by more than `max_heading` (metrics.needs_intervention), it puts the car back on the
-centre line, aligned with the lane, and resets the controller (fusion and EKF); driving goes on
-(or the episode ends, for recovery trials).
+centre line, aligned with the lane, and resets the controller (fusion and EKF), telling it how far
+the car was moved, as a real car's odometry logs the takeover drive (the map localiser carries
+its estimate along); driving goes on (or the episode ends, for recovery trials).
 
 Controllers: `PolicyController` wraps the deployment `Runtime` and sees only the sensors.
 `ExpertReference` is the simulator's own pure-pursuit expert steering from the true pose and the
@@ -55,7 +56,7 @@ class Controller(Protocol):
 
     def begin(self, route: RouteMapper, path: LanePath) -> None: ...
 
-    def reset(self) -> None: ...
+    def reset(self, moved: np.ndarray | None = None) -> None: ...
 
     def control(self, frame: Frame) -> float: ...
 
@@ -71,8 +72,8 @@ class PolicyController:
         self.route = route  # the lane path is the simulator's: the policy never sees it
         self.runtime.reset()
 
-    def reset(self) -> None:
-        self.runtime.reset()
+    def reset(self, moved: np.ndarray | None = None) -> None:
+        self.runtime.reset(moved)
 
     def control(self, frame: Frame) -> float:
         return self.runtime.step(frame.scan, frame.odometry, frame.gps, self.route)
@@ -104,7 +105,7 @@ class ExpertReference:
         self._error = self._rng.normal(0.0, self.timing_sigma)
         self._distance = 0.0
 
-    def reset(self) -> None:
+    def reset(self, moved: np.ndarray | None = None) -> None:
         pass  # pure pursuit keeps no state worth forgetting
 
     def steering_pose(self, truth: VehicleState) -> VehicleState:
@@ -241,8 +242,9 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
             if config.stop_on_intervention:
                 break
             (px, py), th = path.at(progress)
+            moved = np.array([px - state.x, py - state.y])
             state = car.place(float(px), float(py), th)
-            controller.reset()
+            controller.reset(moved)
             offset, heading_error = 0.0, 0.0
         speed = speed_driver.act(state).speed
         pose = town.world.sensor_pose(state.x, state.y, state.yaw, params.wheelbase)
