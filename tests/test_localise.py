@@ -1,3 +1,4 @@
+import copy
 import math
 
 import numpy as np
@@ -119,7 +120,15 @@ def test_filter_learns_the_gps_error_and_carries_it_along_the_road():
     assert coasting.max() < 0.8
     assert loc.position is not None and np.sqrt(np.diag(loc.cov[:2, :2])).max() < 1.5
 
-    # the safety driver moved the car: the position restarts from the fix, the GPS error is kept
+    # the safety driver moved the car 1.2 m to the left and said so (the odometry of the takeover):
+    # the position moves with it, and the GPS error learnt stays
+    told = copy.deepcopy(loc)
+    before, gps_error = told.position, told.state[2:].copy()
+    told.reset(np.array([0.0, 1.2]))
+    assert np.allclose(told.position, before + [0.0, 1.2]) and np.array_equal(told.state[2:], gps_error)
+    truth = np.array([10.0 * 0.1 * 120, 1.2])
+    assert np.linalg.norm(told.step(12.0, 10.0, 0.0, truth + bias, scan=np.zeros((0, 4))) - truth) < 0.8
+    # ... or did not: the position restarts from the fix, the GPS error is kept
     loc.reset()
     assert loc.position is None
     assert _drive(loc, surveyor, 1, bias, start=200, register=False)[0] < 0.8

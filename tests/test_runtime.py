@@ -206,6 +206,9 @@ def test_map_is_placed_by_the_localiser_which_a_reset_keeps(tmp_path):
     rt.step(_scan(rng), Odometry(0.0, 10.0, 0.0), GpsFix(float(lat), float(lon), 0.0), route)
     localiser = rt._localiser
     assert localiser is not None and localiser.position is not None
+    before = localiser.position
+    rt.reset(np.array([0.5, -1.0]))  # a takeover whose move the odometry logged: the position goes along
+    assert rt._localiser is localiser and np.allclose(localiser.position, before + [0.5, -1.0])
     rt.reset()  # the safety driver moved the car: the position restarts, the filter (and its GPS error) stays
     assert rt._localiser is localiser and localiser.position is None
     assert Runtime(policy, prepare=PREP, localise=False)._localiser is None
