@@ -10,8 +10,8 @@ Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off
 the expert steers it back, so the logged curvature holds the recoveries a policy must learn. (A
 disturbance of the pursuit *target* instead would make the car follow an unobservable offset
 path: its labels carry almost no centring signal, and a policy trained on them ignores lateral
-offset.) The speed follows a
-profile that slows for the path's curvature (lateral-acceleration limit, braking ahead).
+offset.) The speed follows a profile that slows for the path's curvature (lateral-acceleration
+limit, braking ahead).
 
 Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
 before to `turn_after` m after a junction where the route turns by more than `turn_angle`;
@@ -154,8 +154,8 @@ def _quintic_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float]:
         slope = np.gradient(kappa, t[:, 0]) / speed  # d kappa / d s
         return float(np.abs(kappa).max() + _RAMP_M * np.abs(slope).max())
 
-    best = min(_TANGENTS, key=cost)
-    return curve(0, best), cost(best)
+    score, best = min((cost(tangent), tangent) for tangent in _TANGENTS)
+    return curve(0, best), score
 
 
 def _unit_spiral_turn(turn: float, share: float, n: int) -> tuple[np.ndarray, float]:
@@ -191,9 +191,10 @@ def _spiral_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float] | No
         return _unit_spiral_turn(abs(turn), share, 256)[1] / tangent
 
     def cost(share: float) -> float:  # slope: the peak reached over the ramp's scaled length
-        return peak(share) + _RAMP_M * peak(share) ** 2 / (share * abs(turn))
+        kappa = peak(share)
+        return kappa + _RAMP_M * kappa ** 2 / (share * abs(turn))
 
-    share = min(_RAMP_SHARES, key=cost)
+    score, share = min((cost(share), share) for share in _RAMP_SHARES)
     radius = 1.0 / peak(share)
     n = max(int(math.ceil(6.0 * radius * abs(turn) * (1 + share) / step)), 2)
     unit, _ = _unit_spiral_turn(abs(turn), share, n)
@@ -202,7 +203,7 @@ def _spiral_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float] | No
     start = corner - tangent * d0
     turn_xy = start + radius * (unit[:, :1] * d0 + unit[:, 1:] * left)
     before, after = [p0] if ahead > tangent else [], [p1] if behind > tangent else []  # the straight
-    return np.vstack(before + [turn_xy] + after), cost(share)
+    return np.vstack(before + [turn_xy] + after), score
 
 
 def _bridge(p0, d0, p1, d1, step: float) -> np.ndarray:
