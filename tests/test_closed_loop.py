@@ -15,9 +15,9 @@ from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyContro
                                        episode_metrics, run_episode)
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
-from lidarnav.eval.scenarios import Scenario, junction_tour  # noqa: E402
+from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start, street_count  # noqa: E402
 from lidarnav.models import nig_from_raw  # noqa: E402
-from lidarnav.sim.driver import lane_path, random_route  # noqa: E402
+from lidarnav.sim.driver import LanePath, lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
 from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
@@ -144,14 +144,28 @@ def test_runtime_drives_through_blackouts_and_the_report_is_written(town, path, 
 def test_junction_tour_passes_every_junction(town):
     graph = town.network.graph()
     tour = junction_tour(graph, np.random.default_rng(0))
-    degree = {n: len(set(graph.successors(n)) | set(graph.predecessors(n))) for n in graph}
-    junctions = {n for n, d in degree.items() if d >= 3}
+    junctions = {n for n in graph if street_count(graph, n) >= 3}
     assert junctions <= set(tour[1:-1]) | {tour[0]}
     assert all(b != a2 for a2, b in zip(tour[:-2], tour[2:]))  # never turns back
 
 
+def test_straightest_start_keeps_clear_of_junctions():
+    s = np.arange(0.0, 300.0, 0.5)
+    curvature = np.where((s >= 100.0) & (s <= 110.0), 0.01, 0.0)  # one bend; straight elsewhere
+    xy = np.stack([s, np.zeros_like(s)], axis=1)
+    path = LanePath([0, 1], xy, s, np.zeros_like(s), curvature, [], xy[[0, -1]])
+    assert straightest_start(path, 60.0) == 0.0
+    # junctions at 0 and 150 m: the first clear straight start lies more than 15 m past the
+    # first, with 60 m of straight road before the bend
+    start = straightest_start(path, 60.0, avoid=[0.0, 150.0])
+    assert 15.0 < start <= 40.0
+    assert 165.0 < straightest_start(path, 60.0, avoid=[0.0, 30.0, 150.0]) <= 240.0
+    everywhere = np.arange(0.0, 300.0, 20.0)  # nothing is clear: the straightest start of all
+    assert straightest_start(path, 60.0, avoid=everywhere) == 0.0
+
+
 def test_recovery_trial_of_the_reference_is_scored_and_plotted(town, path, tmp_path):
-    from lidarnav.eval.scenarios import RECOVERY_CONFIG, straightest_start
+    from lidarnav.eval.scenarios import RECOVERY_CONFIG
 
     rotation = math.radians(10.0)
     ep = run_episode(town, path, ExpertReference(), seed=0, config=RECOVERY_CONFIG,

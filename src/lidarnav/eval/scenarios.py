@@ -4,7 +4,7 @@
                  straight through every junction (a LiDAR-only policy cannot know where a
                  route turns; turns are the intersections suite's), `lane_m` metres each
                  where the town has a road that long, with or without a LiDAR failure every 50 m;
-  recovery       start on the lane centre of a straight stretch, rotated clockwise (-) or
+  recovery       start on the lane centre of a straight stretch clear of junctions, rotated clockwise (-) or
                  counter-clockwise (+) by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The
                  heading rule would fire at once (the start is beyond pi/10 by construction), so
                  the safety driver steps in only when the car leaves the road (2.5 m off the
@@ -17,7 +17,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,7 +78,11 @@ class Scenario:
         if self.suite == "lane":  # run_episode stops max_lookahead (12 m) short of the path's end
             return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
         path = lane_path(graph, random_route(graph, rng, length + 100.0))
-        return [(path, straightest_start(path, 60.0) if self.straight_start else 0.0)]
+        if not self.straight_start:
+            return [(path, 0.0)]
+        ends = [(0.0, path.nodes[0]), (path.length, path.nodes[-1])]
+        junctions = [s for s, node in ends + [(j.s, j.node) for j in path.junctions] if street_count(graph, node) >= 3]
+        return [(path, straightest_start(path, 60.0, avoid=junctions))]
 
 
 def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: int = 64) -> LanePath:
@@ -100,15 +104,28 @@ def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: in
     return best
 
 
-def straightest_start(path: LanePath, ahead: float) -> float:
-    """The arc length (m) whose next `ahead` metres have the least peak |curvature|."""
+def street_count(graph, node) -> int:
+    """How many streets meet at a node (a junction has three or more)."""
+    return len(set(graph.successors(node)) | set(graph.predecessors(node)))
+
+
+def straightest_start(path: LanePath, ahead: float, avoid: Sequence[float] = (), behind: float = 15.0) -> float:
+    """The arc length (m) whose next `ahead` metres have the least peak |curvature|, among the starts
+    with no position of `avoid` (junctions, m) from `behind` m before them to `ahead` m on; among
+    all starts when none is clear. A start inside a junction is no straight stretch: a policy
+    without a route cannot know which of its roads the lane follows."""
     step = float(path.s[1] - path.s[0])
     n = max(int(ahead / step), 1)
     k = np.abs(path.curvature)
     if len(k) <= n:
         return 0.0
-    peak = np.array([k[i:i + n].max() for i in range(0, len(k) - n, 4)])
-    return float(path.s[4 * int(np.argmin(peak))])
+    starts = np.arange(0, len(k) - n, 4)
+    peak = np.array([k[i:i + n].max() for i in starts])
+    s, marks = path.s[starts], np.asarray(avoid, dtype=float)[None, :]
+    clear = ~((marks >= s[:, None] - behind) & (marks <= s[:, None] + ahead)).any(axis=1)
+    if clear.any():
+        peak = np.where(clear, peak, np.inf)
+    return float(s[int(np.argmin(peak))])
 
 
 def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list[int]:
