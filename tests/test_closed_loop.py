@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -21,7 +22,7 @@ from lidarnav.sim.driver import LanePath, lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
 from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
-from lidarnav.sim.vehicle import VehicleState  # noqa: E402
+from lidarnav.sim.vehicle import Vehicle, VehicleState  # noqa: E402
 from lidarnav.sparse import global_avg_pool  # noqa: E402
 
 THIN = LidarConfig(azimuth_steps=60)  # a thin scan keeps the loop quick
@@ -162,6 +163,33 @@ def test_straightest_start_keeps_clear_of_junctions():
     assert 165.0 < straightest_start(path, 60.0, avoid=[0.0, 30.0, 150.0]) <= 240.0
     everywhere = np.arange(0.0, 300.0, 20.0)  # nothing is clear: the straightest start of all
     assert straightest_start(path, 60.0, avoid=everywhere) == 0.0
+
+
+def _peak_offset(rotation: float, kappa: float, config: LoopConfig) -> float:
+    """Peak lateral offset (m) of a car started on a straight lane rotated by `rotation` and
+    steered back at a constant curvature `kappa` until it heads along the lane."""
+    car = Vehicle(config.vehicle, x=0.0, y=0.0, yaw=rotation, speed=config.speed.cruise_speed)
+    peak = 0.0
+    while car.state.yaw > 0.0:
+        peak = max(peak, car.state.y)
+        car.step(-kappa, config.speed.cruise_speed)
+    return peak
+
+
+def test_largest_recovery_rotation_is_feasible_but_tight():
+    from lidarnav.eval.scenarios import RECOVERY_ANGLES_DEG, RECOVERY_CONFIG
+
+    rotation, lock = math.radians(max(RECOVERY_ANGLES_DEG)), RECOVERY_CONFIG.vehicle.max_curvature
+    radius = 1.0 / lock
+    # the arc alone (an ideal steering) stays within R (1 - cos theta) of the lane centre
+    assert _peak_offset(rotation, lock, replace(RECOVERY_CONFIG, vehicle=replace(
+        RECOVERY_CONFIG.vehicle, latency_frames=0, max_steer_rate=1e6))) == pytest.approx(
+        radius * (1.0 - math.cos(rotation)), abs=0.15)
+    # the steering's latency and rate limit carry the car most of the way to the takeover line
+    # even at full lock from the first frame; a gentle constant command crosses it
+    full_lock = _peak_offset(rotation, lock, RECOVERY_CONFIG)
+    assert 1.5 < full_lock < RECOVERY_CONFIG.max_offset
+    assert _peak_offset(rotation, 0.07, RECOVERY_CONFIG) > RECOVERY_CONFIG.max_offset
 
 
 def test_recovery_trial_of_the_reference_is_scored_and_plotted(town, path, tmp_path):

@@ -9,6 +9,7 @@ from lidarnav.data.drive import OXTS_FIELDS, Drive  # noqa: E402
 from lidarnav.data.labels import LabelConfig, lookahead_labels  # noqa: E402
 from lidarnav.data.osm import read_osm  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
+from lidarnav.sim.driver import DriverParams  # noqa: E402
 from lidarnav.sim.simulate import simulate_drive  # noqa: E402
 
 SPARSE = LidarConfig(azimuth_steps=120)  # a thin scan keeps the test quick
@@ -48,6 +49,15 @@ def test_simulated_drive_reads_back_with_every_part(tmp_path):
     assert len(lab.frames) > 0 and np.abs(lab.y).max() < 0.25
 
 
+def test_cruise_speed_sets_the_logged_speed(tmp_path):
+    fast = simulate_drive(3, tmp_path / "fast", km=0.06, seed=2, lidar_config=SPARSE, progress=False)
+    slow = simulate_drive(3, tmp_path / "slow", km=0.06, seed=2, lidar_config=SPARSE, progress=False,
+                          driver_params=DriverParams(cruise_speed=5.0))
+    v_fast, v_slow = Drive(fast.out).oxts["vf"], Drive(slow.out).oxts["vf"]
+    assert v_slow.max() < 5.2 < 9.5 < v_fast.max()  # both start from rest
+    assert slow.frames > 1.3 * fast.frames
+
+
 def test_same_seed_same_bits_and_cli(tmp_path):
     a = simulate_drive(3, tmp_path / "a", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
     b = simulate_drive(3, tmp_path / "b", km=0.02, seed=2, lidar_config=SPARSE, progress=False)
@@ -62,5 +72,7 @@ def test_same_seed_same_bits_and_cli(tmp_path):
     assert np.array_equal(Drive(a.out).scan(5), Drive(exact.out).scan(5))
     with pytest.raises(ValueError):
         simulate_drive(3, tmp_path / "c", km=0.0)
+    with pytest.raises(ValueError, match="cruise speed"):
+        simulate_drive(3, tmp_path / "c", km=0.1, driver_params=DriverParams(cruise_speed=0.0))
     with pytest.raises(FileNotFoundError):
         simulate_drive("missing.osm", tmp_path / "d", km=0.1)

@@ -74,6 +74,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
     if not km > 0:
         raise ValueError(f"km must be positive, got {km}")
+    if not driver_params.cruise_speed > 0:
+        raise ValueError(f"the cruise speed must be positive, got {driver_params.cruise_speed} m/s")
     out = Path(out)
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
     rng_route, rng_driver, rng_imu, rng_gps, rng_lidar = streams
@@ -118,8 +120,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
 def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
-                       driver_params=DriverParams(steer_noise_std=args.steer_noise, swerve_every=args.swerve_every,
-                                                  swerve_in_turns=args.swerve_in_turns),
+                       driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
+                                                  swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
                        gps_sigma=args.gps_sigma)
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
@@ -133,6 +135,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--km", type=float, required=True, help="kilometres to drive")
     p.add_argument("--out", required=True, help="drive folder to create")
     p.add_argument("--seed", type=int, default=0, help="world details, route, driver and sensor noise")
+    p.add_argument("--cruise-speed", type=float, default=DriverParams.cruise_speed, metavar="M/S",
+                   help="the expert's speed on straight roads, m/s (default %(default)s); it slows for "
+                        "curves and turns, and steers for a point 0.8 s (at least 4 m) ahead")
     p.add_argument("--steer-noise", type=float, default=DriverParams.steer_noise_std, metavar="STD",
                    help="the driver's steering disturbance, 1/m of curvature (default %(default)s): "
                         "how far the car strays from the lane centre and is steered back")
