@@ -103,6 +103,26 @@ def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
     assert np.unwrap(path.heading)[-1] - path.heading[0] == pytest.approx(out, abs=0.02)
 
 
+def _corner_path(turn_deg, in_m, out_m):
+    """The lane path of two roads, `in_m` and `out_m` long, meeting at node 0 at turn_deg."""
+    out = np.radians(turn_deg)
+    west = np.hstack([np.linspace(-in_m, 0, 11)[:, None], np.zeros((11, 1))])
+    onward = np.linspace(0, out_m, 11)[:, None] * np.array([[math.cos(out), math.sin(out)]])
+    roads = [_road(1, [1] + list(range(101, 110)) + [0], west),
+             _road(2, [0] + list(range(201, 210)) + [2], onward)]
+    return lane_path(RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph(), [1, 0, 2])
+
+
+def test_sharp_corner_keeps_its_radius_on_a_road_with_room_for_it():
+    # a 146 deg right turn cuts each road about 35 m from the node: an 80 m road has room for
+    # that beside the cut at its other end, so the corner is the one of long roads
+    peak = [np.abs(_menger_curvature(_corner_path(-146, a, b).xy)).max() for a, b in ((80, 130), (300, 300))]
+    assert peak[0] == pytest.approx(peak[1], rel=0.02)
+    # a road too short for the whole cut gets a tighter, still drivable corner
+    short = np.abs(_menger_curvature(_corner_path(-146, 70, 130).xy)).max()
+    assert peak[1] * 1.02 < short < 0.85 * VehicleParams().max_curvature
+
+
 @pytest.mark.parametrize("turn_deg, share", [(30, 1.0), (90, 0.5), (145, 0.3), (145, 0.8)])
 def test_spiral_turn_has_the_road_designers_tangent_length(turn_deg, share):
     # The textbook setting-out of a symmetric clothoid-arc-clothoid of radius 1 with ramps of

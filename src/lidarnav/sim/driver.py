@@ -128,6 +128,10 @@ def _direction(xy: np.ndarray, at_end: bool, span: float = 10.0) -> np.ndarray:
 _TANGENTS = np.linspace(0.6, 2.0, 29)  # quintic tangent lengths tried, in chords
 _RAMP_SHARES = np.linspace(0.2, 1.0, 17)  # shares of a turn taken in its spiral ramps, tried
 _RAMP_M = 1.0  # a bridge's cost: its peak curvature + this x its steepest curvature change
+# a junction's cut takes at most this share of each road, so that the cuts at a road's two ends
+# leave a few metres of it between them; a smaller share (0.4 before) bound the sharpest corners
+# (cuts of 33-35 m on roads of 75-80 m) and turned them tighter than corner_m
+_MAX_CUT_SHARE = 0.48
 
 
 def _quintic_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float]:
@@ -240,7 +244,7 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
               smooth_m: float = 3.0) -> LanePath:
     """The right-lane path of a route given as graph nodes; see the module docstring.
 
-    At a junction each road is cut `corner_m` m (at most 40 % of its length) from the node, and
+    At a junction each road is cut `corner_m` m (at most `_MAX_CUT_SHARE` of its length) from the node, and
     the gap is bridged by `_bridge`; a sharper turn gets a longer bridge (corner_m scales
     with tan(turn / 2), so the turn radius stays about corner_m, on the inside lane of a right
     turn too).
@@ -257,8 +261,8 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     cut = [(corner_m + d) * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t, d in zip(turns, inside)]
     pieces, centre, junctions = [], [], []
     for i, lane in enumerate(lanes):
-        start = min(cut[i - 1], 0.4 * lengths[i]) if i > 0 else 0.0
-        end = lengths[i] - (min(cut[i], 0.4 * lengths[i]) if i < len(turns) else 0.0)
+        start = min(cut[i - 1], _MAX_CUT_SHARE * lengths[i]) if i > 0 else 0.0
+        end = lengths[i] - (min(cut[i], _MAX_CUT_SHARE * lengths[i]) if i < len(turns) else 0.0)
         # the lane polyline's length differs from the centre line's by the offset at bends
         scale = float(np.linalg.norm(np.diff(lane, axis=0), axis=1).sum()) / lengths[i]
         piece = _cut(lane, start * scale, end * scale)
