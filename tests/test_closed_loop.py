@@ -170,10 +170,12 @@ def _peak_offset(rotation: float, kappa: float, config: LoopConfig) -> float:
     steered back at a constant curvature `kappa` until it heads along the lane."""
     car = Vehicle(config.vehicle, x=0.0, y=0.0, yaw=rotation, speed=config.speed.cruise_speed)
     peak = 0.0
-    while car.state.yaw > 0.0:
+    for _ in range(600):  # 60 s: enough to turn back at any kappa the tests give
+        if car.state.yaw <= 0.0:
+            return peak
         peak = max(peak, car.state.y)
         car.step(-kappa, config.speed.cruise_speed)
-    return peak
+    raise AssertionError(f"the car never turned back at {kappa} 1/m")
 
 
 def test_largest_recovery_rotation_is_feasible_but_tight():

@@ -81,17 +81,21 @@ def _menger_curvature(xy):
     return 2.0 * cross / sides
 
 
-@pytest.mark.parametrize("turn_deg", [-150, -120, -90, -45, 45, 90, 120])
-def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
-    # Two 100 m roads meeting at node 0; the second leaves at turn_deg from the first's heading.
+def _corner_path(turn_deg, in_m, out_m):
+    """The lane path of two roads, `in_m` and `out_m` m long, meeting at node 0; the second leaves
+    at turn_deg from the first's heading."""
     out = np.radians(turn_deg)
-    t = np.linspace(0, 100, 11)[:, None]
-    west = np.hstack([t - 100.0, 0.0 * t])
-    onward = t * np.array([[math.cos(out), math.sin(out)]])
+    west = np.hstack([np.linspace(-in_m, 0, 11)[:, None], np.zeros((11, 1))])
+    onward = np.linspace(0, out_m, 11)[:, None] * np.array([[math.cos(out), math.sin(out)]])
     roads = [_road(1, [1] + list(range(101, 110)) + [0], west),
              _road(2, [0] + list(range(201, 210)) + [2], onward)]
-    graph = RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
-    path = lane_path(graph, [1, 0, 2])
+    return lane_path(RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph(), [1, 0, 2])
+
+
+@pytest.mark.parametrize("turn_deg", [-150, -120, -90, -45, 45, 90, 120])
+def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
+    out = np.radians(turn_deg)
+    path = _corner_path(turn_deg, 100.0, 100.0)
     kappa = _menger_curvature(path.xy)
     limit = VehicleParams().max_curvature
     assert np.abs(kappa).max() < 0.85 * limit  # unsmoothed: the path itself, not its average
@@ -101,16 +105,6 @@ def test_turn_curvature_rises_from_zero_and_stays_drivable(turn_deg):
     # up to 0.066 1/m per metre (0.6 rad/s over a 2.7 m wheelbase); the path's samples are 0.5 m
     assert np.abs(np.diff(kappa)).max() < 0.03
     assert np.unwrap(path.heading)[-1] - path.heading[0] == pytest.approx(out, abs=0.02)
-
-
-def _corner_path(turn_deg, in_m, out_m):
-    """The lane path of two roads, `in_m` and `out_m` long, meeting at node 0 at turn_deg."""
-    out = np.radians(turn_deg)
-    west = np.hstack([np.linspace(-in_m, 0, 11)[:, None], np.zeros((11, 1))])
-    onward = np.linspace(0, out_m, 11)[:, None] * np.array([[math.cos(out), math.sin(out)]])
-    roads = [_road(1, [1] + list(range(101, 110)) + [0], west),
-             _road(2, [0] + list(range(201, 210)) + [2], onward)]
-    return lane_path(RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph(), [1, 0, 2])
 
 
 def test_sharp_corner_keeps_its_radius_on_a_road_with_room_for_it():
