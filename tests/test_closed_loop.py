@@ -10,13 +10,14 @@ pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not
 
 from lidarnav.data.dataset import PrepareConfig  # noqa: E402
 from lidarnav.data.localise import localiser_for  # noqa: E402
+from lidarnav.data.osm import street_count  # noqa: E402
 from lidarnav.data.labels import LabelConfig  # noqa: E402
 from lidarnav.deploy import Runtime  # noqa: E402
 from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Town,  # noqa: E402
                                        episode_metrics, run_episode)
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
-from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start, street_count  # noqa: E402
+from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start  # noqa: E402
 from lidarnav.models import nig_from_raw  # noqa: E402
 from lidarnav.sim.driver import LanePath, lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402

@@ -160,6 +160,11 @@ class RoadNetwork:
         return g
 
 
+def street_count(graph, node) -> int:
+    """How many streets meet at a node of `RoadNetwork.graph()` (a junction has three or more)."""
+    return len(set(graph.successors(node)) | set(graph.predecessors(node)))
+
+
 def _parse_float(text: str | None) -> float | None:
     """'7', '7.5 m', '7,5' -> float; None when absent or not a number."""
     if not text:

@@ -153,7 +153,7 @@ class RouteMapper:
     """Route maps for the frames of a drive: its map.osm, route.json and logged GPS and yaw."""
 
     def __init__(self, map_path: str | os.PathLike, route_latlon: np.ndarray, config: MapConfig = MapConfig()) -> None:
-        from lidarnav.data.osm import read_osm
+        from lidarnav.data.osm import read_osm, street_count
 
         self.network = read_osm(map_path)
         self.config = config
@@ -161,9 +161,8 @@ class RouteMapper:
         self.roads = [road.xy for road in self.network.roads]
         self.route = np.stack(proj.to_xy(route_latlon[:, 0], route_latlon[:, 1]), axis=1)
         graph = self.network.graph()
-        # junctions: nodes where three or more streets meet
         self.junctions = np.array(
-            [[graph.nodes[n]["x"], graph.nodes[n]["y"]] for n in graph if len(set(graph.successors(n)) | set(graph.predecessors(n))) >= 3]
+            [[graph.nodes[n]["x"], graph.nodes[n]["y"]] for n in graph if street_count(graph, n) >= 3]
         ).reshape(-1, 2)
         self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
 

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lidarnav.data.osm import street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
 from lidarnav.sim.driver import DriverParams, LanePath, lane_path, random_route
@@ -102,11 +103,6 @@ def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: in
     if best is None:
         raise ValueError("the road graph has no road to drive straight along")
     return best
-
-
-def street_count(graph, node) -> int:
-    """How many streets meet at a node (a junction has three or more)."""
-    return len(set(graph.successors(node)) | set(graph.predecessors(node)))
 
 
 def straightest_start(path: LanePath, ahead: float, avoid: Sequence[float] = (), behind: float = 15.0) -> float:
