@@ -5,7 +5,8 @@ import pytest
 import scipy.special
 
 from lidarnav.data.osm import LocalProjection, Road, RoadNetwork
-from lidarnav.sim.driver import DriverParams, ExpertDriver, _spiral_bridge, _unit_spiral_turn, lane_path, random_route
+from lidarnav.sim.driver import (DriverParams, ExpertDriver, _spiral_bridge, _unit_spiral_turn, junction_turn, lane_path,
+                                  random_route)
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 
 WIDTH = 7.0
@@ -27,8 +28,8 @@ def _cross():
     return RoadNetwork(LocalProjection(48.0, 15.0), roads, [], np.zeros((0, 2)), []).graph()
 
 
-def _grid(n=4, block=80.0):
-    roads, wid = [], 0
+def _grid(n=4, block=80.0, extra=()):
+    roads, wid = list(extra), 0
     node = lambda i, j: 10 * i + j + 1
     for i in range(n):
         for j in range(n - 1):
@@ -336,3 +337,25 @@ def test_swerves_in_turns_steer_late_or_tight_and_the_turn_is_still_made():
         assert swerved.any() and (labels[swerved] == "junk").all()
         assert ((ratios[swerved] <= 0.5 + 1e-9) | (ratios[swerved] >= 1.5 - 1e-9)).all()
         assert "turn" in labels  # the recoveries inside the turn are turn frames
+
+
+def _corner_moves(g, min_turn):
+    return {(u, v, w) for v in g.nodes for u in g.predecessors(v) for w in g.successors(v)
+            if len({u, v, w}) == 3 and abs(junction_turn(g, u, v, w)) >= min_turn}
+
+
+def _moves(route):
+    return set(zip(route, route[1:], route[2:]))
+
+
+def test_corner_seeking_route_takes_every_sharp_corner():
+    g = _grid(extra=[_road(99, [1, 12], [(0.0, 0.0), (80.0, 80.0)])])  # a diagonal: 135 deg corners at its ends
+    sharp = _corner_moves(g, math.radians(130.0))
+    assert len(sharp) >= 4
+    seeking = random_route(g, np.random.default_rng(0), 5000.0, seek_turn=math.radians(130.0))
+    assert sharp <= _moves(seeking)
+    assert all(a != c for a, c in zip(seeking[:-2], seeking[2:]))  # never turns back
+    plain = [len(sharp & _moves(random_route(g, np.random.default_rng(s), 5000.0))) for s in range(4)]
+    assert max(plain) < len(sharp)
+    with pytest.raises(ValueError, match="no corner"):
+        random_route(_grid(), np.random.default_rng(0), 1000.0, seek_turn=math.radians(130.0))

@@ -26,7 +26,7 @@ import numpy as np
 from lidarnav.data.osm import street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
-from lidarnav.sim.driver import DriverParams, LanePath, lane_path, random_route
+from lidarnav.sim.driver import DriverParams, LanePath, drivable_core, lane_path, random_route
 from lidarnav.sim.faults import FaultConfig
 from lidarnav.sim.town import test_town, test_track
 
@@ -132,11 +132,7 @@ def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list
     """
     import networkx as nx
 
-    und = nx.Graph(graph.to_undirected())
-    und.remove_edges_from(list(nx.selfloop_edges(und)))
-    core = nx.k_core(und, 2)
-    if core.number_of_nodes() == 0:
-        raise ValueError("the road graph has no loop to drive around")
+    core = drivable_core(graph)
     junctions = {n for n in core if core.degree(n) >= 3}
     dist = dict(nx.all_pairs_shortest_path_length(core))
     node = min(junctions or core)

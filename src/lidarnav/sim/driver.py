@@ -307,16 +307,8 @@ def junction_turn(graph, u: int, v: int, w: int) -> float:
     return _turn(_edge(graph, u, v), _edge(graph, v, w))
 
 
-def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None,
-                 max_turn: float | None = None) -> list[int]:
-    """A random walk over the graph's nodes of at least length_m metres, never turning back.
-
-    Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
-    than the one just driven always exists; on a one-way trap the walk ends early. With
-    `max_turn` (rad) it goes on only where exactly one road turns by at most that, and ends
-    elsewhere: a lane-stable route, straight through junctions, never a left, a right or a fork
-    (where a policy without a route could not know the way).
-    """
+def drivable_core(graph):
+    """The 2-core of the undirected road graph: the nodes a walk can reach without a dead end."""
     import networkx as nx
 
     simple = nx.Graph(graph.to_undirected())
@@ -324,7 +316,36 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
     core = nx.k_core(simple, 2)
     if core.number_of_nodes() == 0:
         raise ValueError("the road graph has no loop to drive around")
+    return core
+
+
+def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None,
+                 max_turn: float | None = None, seek_turn: float | None = None) -> list[int]:
+    """A random walk over the graph's nodes of at least length_m metres, never turning back.
+
+    Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
+    than the one just driven always exists; on a one-way trap the walk ends early. With
+    `max_turn` (rad) it goes on only where exactly one road turns by at most that, and ends
+    elsewhere: a lane-stable route, straight through junctions, never a left, a right or a fork
+    (where a policy without a route could not know the way).
+
+    With `seek_turn` (rad) it is a drive planned through the town's sharp corners, which a random
+    walk seldom takes: it heads for the nearest corner move (u, v, w) turning by at least that,
+    takes it, and goes on to the next, each once before any again (ties drawn from rng).
+    """
+    import networkx as nx
+
+    core = drivable_core(graph)
     allowed = set(core.nodes)
+    corners: set[tuple[int, int, int]] = set()
+    if seek_turn is not None:
+        corners = {(u, v, w) for v in allowed for u in graph.predecessors(v) for w in graph.successors(v)
+                   if u in allowed and w in allowed and len({u, v, w}) == 3
+                   and abs(junction_turn(graph, u, v, w)) >= seek_turn}
+        if not corners:
+            raise ValueError(f"the town has no corner turning by {math.degrees(seek_turn):.0f} deg or more")
+        hops = dict(nx.all_pairs_shortest_path_length(core))
+    todo = set(corners)
     nodes_sorted = sorted(allowed)
     node = start if start is not None else nodes_sorted[int(rng.integers(len(nodes_sorted)))]
     if node not in allowed:
@@ -338,11 +359,29 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
                 break
         if not options:
             break
+        if corners:
+            options = _towards_corner(options, prev, node, todo, hops)
+            todo = todo or set(corners)
         nxt = options[int(rng.integers(len(options)))]
         total += _edge(graph, node, nxt)["length"]
         prev, node = node, nxt
         route.append(node)
     return route
+
+
+def _towards_corner(options: list[int], prev: int | None, node: int, todo: set, hops: dict) -> list[int]:
+    """The next nodes of a corner-seeking walk at `node` (coming from `prev`): the corner's exit when
+    a corner still to take starts here (it is taken off `todo`), else its first node when the walk
+    stands at a corner's entry, else the options nearest to an entry."""
+    here = sorted(c for c in todo if c[0] == prev and c[1] == node and c[2] in options)
+    if here:
+        todo.discard(here[0])
+        return [here[0][2]]
+    entry = sorted(c[1] for c in todo if c[0] == node and c[1] in options)
+    if entry:
+        return entry[:1]
+    near = [min((hops[v].get(c[0], math.inf) for c in todo), default=math.inf) for v in options]
+    return [v for v, d in zip(options, near) if d == min(near)]
 
 
 @dataclass(frozen=True)

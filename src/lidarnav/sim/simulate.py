@@ -11,6 +11,7 @@ is written beside the drive.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import tempfile
 from dataclasses import dataclass
@@ -60,13 +61,15 @@ def _as_osm_xml(source: Path, target: Path) -> Path:
 def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int = 0,
                    lidar_config: LidarConfig = LidarConfig(),
                    driver_params: DriverParams = DriverParams(),
-                   gps_sigma: float = GPS_SIGMA_M, progress: bool = True) -> SimulationSummary:
+                   gps_sigma: float = GPS_SIGMA_M, seek_turn_deg: float | None = None,
+                   progress: bool = True) -> SimulationSummary:
     """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
 
     The drive ends early when the route does (a one-way trap in a real map); the summary says
     how far it went. `seed` fixes the world details, the route, the driver's steering disturbance
     and all sensor noise: the same arguments give the same bits. `gps_sigma`: the logged GPS
-    fixes' error (m per axis, sensors.CoarseGps).
+    fixes' error (m per axis, sensors.CoarseGps). `seek_turn_deg`: plan the route through the
+    corners that turn by at least that many degrees (driver.random_route's seek_turn).
     """
     from tqdm import tqdm
 
@@ -90,7 +93,9 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
         net = read_osm(osm)
         world = build_world(net, seed=seed)
         graph = net.graph()
-        path = lane_path(graph, random_route(graph, rng_route, 1000.0 * km + 2 * driver_params.max_lookahead))
+        path = lane_path(graph, random_route(
+            graph, rng_route, 1000.0 * km + 2 * driver_params.max_lookahead,
+            seek_turn=None if seek_turn_deg is None else math.radians(seek_turn_deg)))
         route_lat, route_lon = net.projection.to_latlon(path.centreline[:, 0], path.centreline[:, 1])
         writer = DriveWriter(out, map_osm=osm, route_latlon=np.stack([route_lat, route_lon], 1))
     lidar = LidarSensor(world, lidar_config)
@@ -122,7 +127,7 @@ def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
-                       gps_sigma=args.gps_sigma)
+                       gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns)
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
@@ -148,4 +153,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="swerves also in turns: the turn steered too little or too tight for a moment, then recovered")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
                    help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
+    p.add_argument("--seek-turns", type=float, default=None, metavar="DEG",
+                   help="plan the route through the town's corners that turn by at least DEG degrees, "
+                        "for data with the sharp corners a random route seldom drives (default: a random route)")
     p.set_defaults(func=_run)
