@@ -76,3 +76,9 @@ def test_same_seed_same_bits_and_cli(tmp_path):
         simulate_drive(3, tmp_path / "c", km=0.1, driver_params=DriverParams(cruise_speed=0.0))
     with pytest.raises(FileNotFoundError):
         simulate_drive("missing.osm", tmp_path / "d", km=0.1)
+
+
+def test_seek_turns_reaches_the_route_planner(tmp_path):
+    # no town corner turns by 179 deg: the planner refuses, so the option got through
+    with pytest.raises(ValueError, match="no corner"):
+        simulate_drive(3, tmp_path / "sharp", km=0.05, seed=2, lidar_config=SPARSE, seek_turn_deg=179.0, progress=False)
