@@ -415,6 +415,10 @@ class DriverParams:
     junk_offset: float = 2.5  # beyond these the car is off its lane: not driving to learn from
     junk_heading: float = 0.6
 
+    def __post_init__(self) -> None:
+        if not self.cruise_speed > 0:  # the speed profile would stop the car before it starts
+            raise ValueError(f"the cruise speed must be positive, got {self.cruise_speed} m/s")
+
 
 @dataclass(frozen=True)
 class Command:

@@ -77,8 +77,6 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 
     if not km > 0:
         raise ValueError(f"km must be positive, got {km}")
-    if not driver_params.cruise_speed > 0:
-        raise ValueError(f"the cruise speed must be positive, got {driver_params.cruise_speed} m/s")
     out = Path(out)
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
     rng_route, rng_driver, rng_imu, rng_gps, rng_lidar = streams
