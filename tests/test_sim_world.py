@@ -6,9 +6,9 @@ import networkx as nx
 import numpy as np
 import pytest
 
-from lidarnav.data.osm import read_osm
+from lidarnav.data.osm import LocalProjection, Road, RoadNetwork, read_osm
 from lidarnav.sim import town
-from lidarnav.sim.world import Material, WorldConfig, build_world, plot_topdown
+from lidarnav.sim.world import Material, WorldConfig, build_world, junction_corners, plot_topdown
 
 OSM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm"
 
@@ -131,3 +131,96 @@ def test_world_from_krems():
 def test_empty_network_is_refused(track):
     with pytest.raises(ValueError, match="no drivable roads"):
         build_world(track, region=(1e6, 1e6, 1e6 + 1, 1e6 + 1))
+
+
+def _tee(width=6.0):
+    """A T junction at the origin: a through road along x, a side road going south."""
+    through = Road(1, np.arange(1, 14), np.column_stack([np.linspace(-60, 60, 13), np.zeros(13)]), width,
+                   False, "residential")
+    side = Road(2, np.r_[7, np.arange(20, 26)], np.column_stack([np.zeros(7), np.linspace(0, -60, 7)]), width,
+                False, "residential")
+    return RoadNetwork(LocalProjection(48.2, 16.37), [through, side], [], np.zeros((0, 2)), [])
+
+
+def _surface(world, xy):
+    """The material seen from above at each xy."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(world.vertices), o3d.core.Tensor(world.triangles.astype(np.uint32)))
+    xy = np.atleast_2d(xy)
+    rays = np.zeros((len(xy), 6), np.float32)
+    rays[:, :2], rays[:, 2], rays[:, 5] = xy, 50.0, -1.0
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
+    return [Material(int(world.material[h])) for h in hit]
+
+
+def test_junction_corner_is_the_kerb_arc_tangent_to_both_edges():
+    net, r = _tee(), 8.0
+    corners = junction_corners(net.roads, r)
+    assert len(corners) == 2  # the two inside corners of the T; none along the through road
+    c = max(corners, key=lambda c: c.corner[0])  # the south-east one
+    np.testing.assert_allclose(c.corner, [3.0, -3.0], atol=1e-9)
+    np.testing.assert_allclose(c.centre, [3.0 + r, -3.0 - r], atol=1e-9)
+    assert c.radius == r
+    np.testing.assert_allclose(np.linalg.norm(c.arc - c.centre, axis=1), r)
+    np.testing.assert_allclose(sorted(map(tuple, c.arc[[0, -1]])), [(3.0, -3.0 - r), (3.0 + r, -3.0)], atol=1e-9)
+    # paved from the corner out to the arc, whose middle lies r (sqrt 2 - 1) from the corner
+    u = np.array([1.0, -1.0]) / np.sqrt(2.0)
+    reach = r * (np.sqrt(2.0) - 1.0)
+    inside, beyond = c.corner + 0.8 * reach * u, c.corner + (reach + 1.0) * u
+    assert c.clearance(inside[None])[0] < 0 < c.clearance(beyond[None])[0]
+    cfg = dict(terrain_amplitude=0.0, houses=False, tree_prob=0.0, bay_prob=0.0, curb_missing_prob=0.0,
+               curb_low_prob=0.0, driveway_prob=0.0)
+    paved = build_world(net, seed=0, config=WorldConfig(kerb_radius=r, **cfg))
+    bare = build_world(net, seed=0, config=WorldConfig(kerb_radius=0.0, **cfg))
+    assert _surface(paved, inside) == [Material.ASPHALT]
+    assert _surface(bare, inside) != [Material.ASPHALT]
+    assert _surface(paved, beyond) == [Material.SIDEWALK]  # behind the kerb
+    assert paved.ground_z(*(c.arc[len(c.arc) // 2] - 0.3 * u)) == pytest.approx(0.15, abs=0.025)
+    # the roads' own curbs do not run on across the paved corner
+    tri = paved.vertices[paved.triangles]
+    curb = tri[paved.material == Material.CURB][:, :, :2].mean(1)
+    assert (c.clearance(curb) < -0.3).sum() == 0
+    assert junction_corners(net.roads, 0.0) == []
+
+
+def test_expert_junction_paths_stay_on_the_carriageway():
+    """The junction tour's lane paths, with the car's sides (+-0.9 m), run on asphalt at every
+    junction of the test track: the kerb radius holds the expert's turns."""
+    import open3d as o3d
+    import tempfile
+
+    from lidarnav.eval.closed_loop import Town
+    from lidarnav.eval.scenarios import intersection_scenarios
+
+    scs = list(intersection_scenarios(4))
+    t = Town.load(scs[0].write_town(Path(tempfile.mkdtemp())))
+    graph = t.network.graph()
+    plans = [p for sc in scs for p, _ in sc.plan(graph)]
+
+    def metres_off(world):
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(world.vertices), o3d.core.Tensor(world.triangles.astype(np.uint32)))
+        worst = {}
+        for path in plans:
+            s = np.arange(0.0, path.length, 0.5)
+            xy = np.array([path.at(v)[0] for v in s])
+            h = np.interp(s, path.s, np.unwrap(path.heading))
+            off = np.zeros(len(s), bool)
+            for lateral in (-0.9, 0.0, 0.9):
+                q = xy + lateral * np.column_stack([-np.sin(h), np.cos(h)])
+                rays = np.zeros((len(s), 6), np.float32)
+                rays[:, :2], rays[:, 2], rays[:, 5] = q, 100.0, -1.0
+                hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
+                mat = world.material[np.minimum(hit, len(world.material) - 1)]
+                off |= (hit >= len(world.material)) | ~np.isin(mat, [Material.ASPHALT, Material.MARKING])
+            for j in path.junctions:
+                key = (j.node, round(j.turn, 1))
+                worst[key] = max(worst.get(key, 0.0), 0.5 * off[np.abs(s - j.s) <= 20.0].sum())
+        return np.array(list(worst.values()))
+
+    paved = metres_off(t.world)
+    bare = metres_off(build_world(t.network, seed=t.world.seed, config=WorldConfig(kerb_radius=0.0)))
+    assert (bare > 5.0).sum() >= 5  # without kerb radii the sharp right turns cross sidewalk and grass
+    assert paved.max() <= 2.5 and paved.sum() <= 0.1 * bare.sum()

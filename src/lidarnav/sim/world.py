@@ -84,6 +84,7 @@ class WorldConfig:
     setback: tuple[float, float] = (3.0, 8.0)
     fence_prob: float = 0.3  # per generated lot: garden fence along the street
     wall_depth: float = 0.3  # walls start this far below ground so no gap shows
+    kerb_radius: float = 10.0  # junction corners are paved out to a kerb arc of this radius; 0: none
 
 
 class Terrain:
@@ -103,18 +104,126 @@ class Terrain:
         return (self.amp * np.sin(x * self.k[:, 0] + y * self.k[:, 1] + self.phase)).sum(-1)
 
 
+class JunctionCorner:
+    """The paved corner between two neighbouring roads at a node, out to a kerb arc.
+
+    The edges of the roads facing each other meet at `corner`; the kerb is the circle of `radius`
+    about `centre` tangent to both edges, and `arc` runs along it from the first road's edge to
+    the second's. Paved is the triangle (corner, arc[0], arc[-1]) outside that circle: where the
+    two carriageways alone would leave the inside of a turn unpaved. `roads` are the indices of
+    the two roads in the list the corner was found in.
+    """
+
+    def __init__(self, corner: np.ndarray, centre: np.ndarray, radius: float, arc: np.ndarray,
+                 roads: tuple[int, int] = (-1, -1)):
+        self.corner, self.centre, self.radius, self.arc = corner, centre, float(radius), arc
+        self.roads = roads
+        tri = np.stack([corner, arc[0], arc[-1]])
+        self.reach = float(np.linalg.norm(tri - corner, axis=1).max())
+        # outward unit normals and offsets of the triangle's sides, the two road edges first
+        sides = []
+        for i, j, k in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+            d = tri[j] - tri[i]
+            n = np.array([d[1], -d[0]]) / np.linalg.norm(d)
+            n = -n if n @ (tri[k] - tri[i]) > 0 else n
+            sides.append((n, float(n @ tri[i])))
+        self._sides = sides
+
+    def clearance(self, xy: np.ndarray) -> np.ndarray:
+        """A lower bound of the distance to the paved corner, < 0 on it. Points on a road edge count
+        as paved (by 0.1 m), so that the roads' own curbs across the corner are dropped."""
+        d = [xy @ n - o - (0.1 if i < 2 else 0.0) for i, (n, o) in enumerate(self._sides)]
+        return np.maximum(np.maximum.reduce(d), self.radius - np.linalg.norm(xy - self.centre, axis=1))
+
+
+def _lead(piece: np.ndarray, span: float) -> np.ndarray:
+    """Unit direction from a polyline's first point to its point `span` m along (or its end)."""
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(piece, axis=0), axis=1))])
+    at = min(span, s[-1])
+    v = np.array([np.interp(at, s, piece[:, 0]), np.interp(at, s, piece[:, 1])]) - piece[0]
+    return v / max(float(np.linalg.norm(v)), 1e-12)
+
+
+def _corner(a: np.ndarray, hw_a: float, b: np.ndarray, hw_b: float, radius: float,
+            step: float) -> JunctionCorner | None:
+    """The paved corner between arm `a` and the next arm counter-clockwise, `b` (polylines from the
+    shared node outward, with half widths); None where they leave no inside corner.
+
+    Arms are taken as straight lines along their first metres, and again along the distance to
+    the kerb's tangent points, so that a curved street's edge meets the arc where it leaves it.
+    The radius shrinks where a tangent point would lie beyond 90 % of an arm.
+    """
+    node = a[0]
+    length = [float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) for p in (a, b)]
+    span = (10.0, 10.0)
+    for _ in range(2):
+        ua, ub = _lead(a, span[0]), _lead(b, span[1])
+        angle = math.atan2(ua[0] * ub[1] - ua[1] * ub[0], float(ua @ ub)) % (2 * math.pi)
+        if not math.radians(10.0) < angle < math.radians(170.0):
+            return None
+        na, nb = np.array([-ua[1], ua[0]]), np.array([-ub[1], ub[0]])
+        lines = np.column_stack([ua, -ub])
+        # centre: radius beyond both edges, i.e. node + (hw_a + r) na + s ua = node - (hw_b + r) nb + t ub
+        s, t = np.linalg.solve(lines, -(hw_b + radius) * nb - (hw_a + radius) * na)
+        if s <= 0 or t <= 0:
+            return None
+        fit = min(1.0, 0.9 * length[0] / s, 0.9 * length[1] / t)
+        if fit < 1.0:
+            radius *= fit
+            s, t = np.linalg.solve(lines, -(hw_b + radius) * nb - (hw_a + radius) * na)
+        span = (max(s, 5.0), max(t, 5.0))
+    centre = node + (hw_a + radius) * na + s * ua
+    k = np.linalg.solve(lines, -hw_b * nb - hw_a * na)
+    corner = node + hw_a * na + k[0] * ua
+    start, end = -na, nb  # directions from the centre to the tangent points
+    a0 = math.atan2(start[1], start[0])
+    sweep = (math.atan2(end[1], end[0]) - a0 + math.pi) % (2 * math.pi) - math.pi
+    th = a0 + np.linspace(0.0, sweep, max(int(math.ceil(radius * abs(sweep) / step)), 2) + 1)
+    return JunctionCorner(corner, centre, radius, centre + radius * np.column_stack([np.cos(th), np.sin(th)]))
+
+
+def junction_corners(roads: list[Road], radius: float, step: float = 1.0) -> list[JunctionCorner]:
+    """The paved inside corners at every node that several roads (or both ends of one) share."""
+    if radius <= 0:
+        return []
+    uses: dict[int, int] = {}
+    for r in roads:
+        for n in r.nodes.tolist():
+            uses[n] = uses.get(n, 0) + 1
+    arms: dict[int, list[tuple[np.ndarray, float, int]]] = {}  # node: (polyline outward, half width, road)
+    for ri, r in enumerate(roads):
+        for i, n in enumerate(r.nodes.tolist()):
+            if uses[n] > 1:
+                arms.setdefault(n, []).extend((p, r.width / 2, ri) for p in (r.xy[i:], r.xy[i::-1]) if len(p) > 1)
+    corners = []
+    for out in arms.values():
+        heading = [math.atan2(*_lead(p, 10.0)[::-1]) for p, _, _ in out]
+        order = np.argsort(heading)
+        for i, j in zip(order, np.roll(order, -1)):
+            if i == j:
+                continue
+            (a, hw_a, ra), (b, hw_b, rb) = out[i], out[j]
+            c = _corner(a, hw_a, b, hw_b, radius, step)
+            if c is not None:
+                c.roads = (ra, rb)
+                corners.append(c)
+    return corners
+
+
 class RoadClearance:
     """clearance(p) = min over roads of (distance to centre line - half width): < 0 on a carriageway.
 
     Centre lines are sampled every 0.5 m; samples are grouped by half width so each group needs
-    one nearest-neighbour query.
+    one nearest-neighbour query. Paved junction corners (`corners`) count as carriageway, with
+    their `JunctionCorner.clearance`, computed within 3 m of them.
     """
 
-    def __init__(self, roads: list[Road], spacing: float = 0.5):
+    def __init__(self, roads: list[Road], corners: list[JunctionCorner] = (), spacing: float = 0.5):
         groups: dict[float, list[np.ndarray]] = {}
         for r in roads:
             groups.setdefault(round(r.width / 2, 3), []).append(_resample(r.xy, spacing))
         self._trees = [(hw, cKDTree(np.concatenate(p))) for hw, p in groups.items()]
+        self._corners = list(corners)
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
@@ -122,6 +231,12 @@ class RoadClearance:
         for hw, tree in self._trees:
             d, _ = tree.query(xy)
             np.minimum(out, d - hw, out=out)
+        if self._corners and len(xy):
+            near = cKDTree(xy)
+            for c in self._corners:
+                i = np.asarray(near.query_ball_point(c.corner, c.reach + 3.0), dtype=np.int64)
+                if len(i):
+                    out[i] = np.minimum(out[i], c.clearance(xy[i]))
         return out
 
 
@@ -276,7 +391,7 @@ def place_houses(roads: list[Road], rng: np.random.Generator, existing: list[np.
     sidewalk with a random setback and is kept only when it stays 2 m clear of every carriageway
     and does not overlap an `existing` footprint or an earlier house.
     """
-    clearance = clearance or RoadClearance(roads)
+    clearance = clearance or RoadClearance(roads, junction_corners(roads, config.kerb_radius))
     cand = []
     sw = config.sidewalk_width[1]
     for r in roads:
@@ -447,9 +562,11 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
         raise ValueError("no drivable roads to build a world from")
     cfg = config
     terrain = Terrain(seed, cfg.terrain_amplitude, cfg.terrain_wavelength)
-    clear = RoadClearance(net.roads)
+    corners = junction_corners(net.roads, cfg.kerb_radius)
+    clear = RoadClearance(net.roads, corners)
     mesh = _Mesh()
     trees, poles, cars = [], [], []
+    curb_of = np.zeros(len(net.roads))  # each road's curb height, for the corners between roads
 
     for ri, road in enumerate(net.roads):
         rng = np.random.default_rng([seed, 1, ri])
@@ -468,6 +585,7 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
             curb0 = rng.uniform(0.03, 0.08)
         else:
             curb0 = cfg.curb_height + rng.uniform(-0.02, 0.02)
+        curb_of[ri] = curb0
         for side in (-1.0, 1.0):
             edge = np.full(n, hw)
             curb = np.full(n, curb0)
@@ -516,6 +634,30 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
             dash = (np.floor(s / 3.0).astype(int) % 3 == 0)[:-1] & (s[:-1] > 8) & (s[1:] < s[-1] - 8)
             v, f = _strip(p, nrm, -0.06, 0.06, crown + 0.005, crown + 0.005, terrain, keep=dash)
             mesh.add(v, f, Material.MARKING)
+
+    # junction corners: asphalt out to the kerb arc, then (between kerbed roads) curb, sidewalk, verge
+    rng = np.random.default_rng([seed, 3])
+    for c in corners:
+        to_corner = c.corner - c.arc
+        reach = np.linalg.norm(to_corner, axis=1)
+        inward = to_corner / np.maximum(reach, 1e-9)[:, None]
+        for f0, f1 in ((0.0, 0.4), (0.4, 0.75), (0.75, 1.0)):  # rings, so the surface follows the terrain
+            v, f = _strip(c.arc, inward, f0 * reach, f1 * reach, 0.0, 0.0, terrain)
+            mesh.add(v, f, Material.ASPHALT)
+        curb = float(min(curb_of[list(c.roads)]))
+        if curb <= 0:
+            continue
+        out = (c.arc - c.centre) / c.radius  # radial, towards the road: the sidewalk lies at negative offsets
+        sw = min(rng.uniform(*cfg.sidewalk_width), 0.6 * c.radius)
+        verge = min(cfg.verge_width, 0.9 * c.radius - sw)
+        v, f = _strip(c.arc, out, 0.0, 0.0, 0.0, curb, terrain, keep=clear(c.arc[:-1] / 2 + c.arc[1:] / 2) > -0.05)
+        mesh.add(v, f, Material.CURB)
+        walk_ok = clear(_quad_centres(c.arc, out, 0.0, -sw)) > 0.0
+        v, f = _strip(c.arc, out, 0.0, -sw, curb, curb, terrain, keep=walk_ok)
+        mesh.add(v, f, Material.SIDEWALK)
+        verge_ok = clear(_quad_centres(c.arc, out, -sw, -sw - verge)) > 0.0
+        v, f = _strip(c.arc, out, -sw, -sw - verge, curb, -0.03, terrain, keep=verge_ok)
+        mesh.add(v, f, Material.GROUND)
 
     # buildings: OSM footprints, plus generated houses along empty streets
     rng = np.random.default_rng([seed, 2])
