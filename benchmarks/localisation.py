@@ -26,18 +26,24 @@ def main() -> int:
     ap.add_argument("--metres", type=float, default=600.0, help="metres of each tour (default %(default)s)")
     ap.add_argument("--gps-sigma", type=float, default=None, help="the GPS error, m per axis (default the loop's)")
     ap.add_argument("--near-m", type=float, default=15.0, help="'near a junction' within this many metres")
+    ap.add_argument("--map-kerb-radius", type=float, default=None,
+                    help="the map's junction kerb radius, m (default the localiser's; 0: the road strips alone)")
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
 
-    from lidarnav.data.localise import localiser_for
+    from lidarnav.data.localise import LocaliserConfig, localiser_for
     from lidarnav.eval.closed_loop import ExpertReference, Town, run_episode
     from lidarnav.eval.scenarios import intersection_scenarios
     from lidarnav.files import write_json
 
+    config = LocaliserConfig()
+    if args.map_kerb_radius is not None:
+        config = replace(config, kerb_radius_m=args.map_kerb_radius)
+
     class Scored(ExpertReference):
         def begin(self, route, path):
             super().begin(route, path)
-            self.route, self.localiser, self.rows = route, localiser_for(route.network), []
+            self.route, self.localiser, self.rows = route, localiser_for(route.network, config), []
 
         def control(self, frame):
             fix = self.route.fixes(frame.gps.lat, frame.gps.lon)
@@ -74,6 +80,7 @@ def main() -> int:
         return float(np.sqrt(np.mean(r[mask, col] ** 2)))
 
     out = {"seeds": args.seeds, "metres_per_tour": args.metres, "frames": len(r), "near_m": args.near_m,
+           "map_kerb_radius_m": config.kerb_radius_m,
            "registrations_taken": float(r[:, 5].mean()), "step_ms_median": float(np.median(r[:, 6]) * 1e3)}
     for name, mask in (("all", np.ones(len(r), bool)), ("near_junctions", near), ("elsewhere", ~near)):
         out[name] = {"frames": int(mask.sum()),

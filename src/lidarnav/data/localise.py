@@ -9,8 +9,8 @@ survey). Two parts:
 
 - `RoadSurfaceRegistration.measure`: the scan's ground returns, their intensity corrected for
   the angle of incidence on flat ground, mark each cell of a heading-up grid as asphalt (dark)
-  or not (sidewalk, verge, curb); the map's carriageways (each road at its OSM width) are drawn
-  on the same grid; the correlation of the two over translations gives a likelihood, whose mean
+  or not (sidewalk, verge, curb); the map's carriageways (each road at its OSM width, and the
+  junction corners paved out to `kerb_radius_m`, `data.corners`) are drawn on the same grid; the correlation of the two over translations gives a likelihood, whose mean
   and covariance are the measurement. The heading comes from the INS (good to 0.1 deg), so only
   the translation is searched. Along a straight road the likelihood is flat along it and the
   covariance says so.
@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lidarnav.data.corners import KERB_RADIUS_M, JunctionCorner, junction_corners
 from lidarnav.data.drive import Drive
 from lidarnav.data.osm import RoadNetwork
 from lidarnav.data.routemap import heading_up_pixels, metres_to_pixels, near_line
@@ -49,7 +50,8 @@ class LocaliserConfig:
     plus white `gps_jitter_m`; odometry errs by `odometry_error` of the distance driven; a
     registration's covariance is at least `registration_floor_m` squared and is gated at a
     Mahalanobis distance of `gate`. `lever_arm_m`: the LiDAR stands that far ahead of the GPS
-    reference point (the rear axle of the simulated car).
+    reference point (the rear axle of the simulated car). `kerb_radius_m`: the map's junction
+    corners are paved out to kerb arcs of this radius (0: the roads' strips alone).
     """
 
     cell_m: float = 0.5
@@ -62,6 +64,7 @@ class LocaliserConfig:
     asphalt_below: float = 0.16
     paint_above: float = 0.5
     temperature: float = 4.0
+    kerb_radius_m: float = KERB_RADIUS_M
     gps_sigma_m: float = 3.0
     gps_tau_s: float = 60.0
     gps_jitter_m: float = 0.3
@@ -108,11 +111,13 @@ def road_surface(scan: np.ndarray, config: LocaliserConfig) -> tuple[np.ndarray,
 class RoadSurfaceRegistration:
     """The LiDAR's position from one scan's road surface against the map's carriageways."""
 
-    def __init__(self, roads: list[np.ndarray], widths: list[float], config: LocaliserConfig = LocaliserConfig()):
+    def __init__(self, roads: list[np.ndarray], widths: list[float], config: LocaliserConfig = LocaliserConfig(),
+                 corners: list[JunctionCorner] = ()):
         if len(roads) != len(widths):
             raise ValueError(f"{len(roads)} roads but {len(widths)} widths")
         self.roads = [np.asarray(r, dtype=np.float64) for r in roads]
         self.widths = [float(w) for w in widths]
+        self.corners = [np.vstack([c.corner, c.arc]) for c in corners]  # paved polygons
         self.config = config
         self.size = int(round(config.grid_m / config.cell_m))
         self.margin = int(round(config.search_m / config.cell_m))
@@ -148,6 +153,10 @@ class RoadSurfaceRegistration:
                 # PIL's pixel i spans [i, i + 1): its centre is at i + 0.5, ours at i
                 draw.line(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255,
                           width=max(1, int(round(width / self.config.cell_m))), joint="curve")
+        for polygon in self.corners:
+            if near_line(polygon, position, n * self.config.cell_m * 0.75):
+                rows, cols = heading_up_pixels(polygon, position, yaw, shape, self.config.cell_m)
+                draw.polygon(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255)
         return np.where(np.asarray(image) > 0, 1.0, -1.0)
 
     def measure(self, scan: np.ndarray, guess: np.ndarray, yaw: float) -> Registration | None:
@@ -275,7 +284,9 @@ class MapLocaliser:
 def localiser_for(network: RoadNetwork, config: LocaliserConfig = LocaliserConfig()) -> MapLocaliser:
     """A localiser registering scans to the carriageways of a `RoadNetwork` (osm.read_osm)."""
     roads = network.roads
-    return MapLocaliser(RoadSurfaceRegistration([r.xy for r in roads], [r.width for r in roads], config), config)
+    corners = junction_corners(roads, config.kerb_radius_m)
+    return MapLocaliser(RoadSurfaceRegistration([r.xy for r in roads], [r.width for r in roads], config, corners),
+                        config)
 
 
 def localise_drive(drive: Drive, network: RoadNetwork, fixes: np.ndarray,
