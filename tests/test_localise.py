@@ -4,8 +4,10 @@ import math
 import numpy as np
 import pytest
 
+from lidarnav.data.corners import junction_corners
 from lidarnav.data.localise import (LocaliserConfig, MapLocaliser, Registration, RoadSurfaceRegistration,
                                     road_surface)
+from lidarnav.data.osm import Road
 
 H = LocaliserConfig().mount_height_m
 ASPHALT, SIDEWALK = 0.10, 0.30
@@ -69,6 +71,17 @@ def test_registration_at_a_junction_finds_the_lidar_in_both_axes(yaw):
     found = reg.measure(scan, guess, yaw)
     assert np.linalg.norm(found.xy - truth) < 0.35
     assert np.sqrt(np.linalg.eigvalsh(found.cov)).max() < 0.6
+
+
+def test_map_paves_the_junction_corners_out_to_the_kerb_arc():
+    through = Road(1, np.array([1, 2, 3]), np.array([[-100.0, 0.0], [0.0, 0.0], [100.0, 0.0]]), 7.0, False, "residential")
+    side = Road(2, np.array([2, 4]), T_ROADS[1], 7.0, False, "residential")
+    radius = 6.0
+    paved = RoadSurfaceRegistration(T_ROADS, T_WIDTHS, corners=junction_corners([through, side], radius))
+    bare = RoadSurfaceRegistration(T_ROADS, T_WIDTHS)
+    added = ((paved.carriageways(np.zeros(2), 0.3) > 0).sum() - (bare.carriageways(np.zeros(2), 0.3) > 0).sum())
+    # two right-angle corners, each a square of side r less a quarter disc
+    assert added * LocaliserConfig().cell_m ** 2 == pytest.approx(2 * radius ** 2 * (1 - math.pi / 4), rel=0.15)
 
 
 def test_registration_on_a_straight_road_knows_the_side_but_not_how_far_along():
