@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from lidarnav.data.osm import Road
+from lidarnav.data.osm import Road, node_uses
 
 KERB_RADIUS_M = 10.0  # holds the expert's sharpest right turns (about 150 deg) with the car's width
 
@@ -28,7 +28,7 @@ class JunctionCorner:
     """
 
     def __init__(self, corner: np.ndarray, centre: np.ndarray, radius: float, arc: np.ndarray,
-                 roads: tuple[int, int] = (-1, -1)):
+                 roads: tuple[int, int]):
         self.corner, self.centre, self.radius, self.arc = corner, centre, float(radius), arc
         self.roads = roads
         tri = np.stack([corner, arc[0], arc[-1]])
@@ -57,10 +57,11 @@ def _lead(piece: np.ndarray, span: float) -> np.ndarray:
     return v / max(float(np.linalg.norm(v)), 1e-12)
 
 
-def _corner(a: np.ndarray, hw_a: float, b: np.ndarray, hw_b: float, radius: float,
-            step: float) -> JunctionCorner | None:
+def _corner(a: np.ndarray, hw_a: float, b: np.ndarray, hw_b: float, radius: float, step: float,
+            roads: tuple[int, int]) -> JunctionCorner | None:
     """The paved corner between arm `a` and the next arm counter-clockwise, `b` (polylines from the
-    shared node outward, with half widths); None where they leave no inside corner.
+    shared node outward, with half widths, of the roads numbered `roads`); None where they leave
+    no inside corner.
 
     Arms are taken as straight lines along their first metres, and again along the distance to
     the kerb's tangent points, so that a curved street's edge meets the arc where it leaves it.
@@ -92,17 +93,15 @@ def _corner(a: np.ndarray, hw_a: float, b: np.ndarray, hw_b: float, radius: floa
     a0 = math.atan2(start[1], start[0])
     sweep = (math.atan2(end[1], end[0]) - a0 + math.pi) % (2 * math.pi) - math.pi
     th = a0 + np.linspace(0.0, sweep, max(int(math.ceil(radius * abs(sweep) / step)), 2) + 1)
-    return JunctionCorner(corner, centre, radius, centre + radius * np.column_stack([np.cos(th), np.sin(th)]))
+    return JunctionCorner(corner, centre, radius, centre + radius * np.column_stack([np.cos(th), np.sin(th)]),
+                          roads)
 
 
 def junction_corners(roads: list[Road], radius: float, step: float = 1.0) -> list[JunctionCorner]:
     """The paved inside corners at every node that several roads (or both ends of one) share."""
     if radius <= 0:
         return []
-    uses: dict[int, int] = {}
-    for r in roads:
-        for n in r.nodes.tolist():
-            uses[n] = uses.get(n, 0) + 1
+    uses = node_uses(roads)
     arms: dict[int, list[tuple[np.ndarray, float, int]]] = {}  # node: (polyline outward, half width, road)
     for ri, r in enumerate(roads):
         for i, n in enumerate(r.nodes.tolist()):
@@ -116,8 +115,7 @@ def junction_corners(roads: list[Road], radius: float, step: float = 1.0) -> lis
             if i == j:
                 continue
             (a, hw_a, ra), (b, hw_b, rb) = out[i], out[j]
-            c = _corner(a, hw_a, b, hw_b, radius, step)
+            c = _corner(a, hw_a, b, hw_b, radius, step, (ra, rb))
             if c is not None:
-                c.roads = (ra, rb)
                 corners.append(c)
     return corners

@@ -137,10 +137,7 @@ class RoadNetwork:
         """
         import networkx as nx
 
-        uses: dict[int, int] = {}
-        for r in self.roads:
-            for n in r.nodes.tolist():
-                uses[n] = uses.get(n, 0) + 1
+        uses = node_uses(self.roads)
         g = nx.MultiDiGraph()
         for r in self.roads:
             ids = r.nodes.tolist()
@@ -158,6 +155,15 @@ class RoadNetwork:
                     if r.oneway:
                         break
         return g
+
+
+def node_uses(roads: list[Road]) -> dict[int, int]:
+    """How many times each node id occurs over the roads' vertices: more than once where roads meet."""
+    uses: dict[int, int] = {}
+    for r in roads:
+        for n in r.nodes.tolist():
+            uses[n] = uses.get(n, 0) + 1
+    return uses
 
 
 def street_count(graph, node) -> int:
