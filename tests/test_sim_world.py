@@ -102,7 +102,8 @@ def test_world_from_town(track, tmp_path):
     assert np.all(steps < 0.18)
     x, y, z, yaw, pitch, roll = w.pose_on_ground(*p, np.arctan2(t[1], t[0]))
     assert abs(pitch) < 1e-3 and abs(roll) < 1e-3 and z == pytest.approx(z_centre)
-    assert np.isnan(w.ground_z(1e5, 1e5))
+    assert np.isnan(w.ground_z(1e5, 1e5)) and w.ground_material(1e5, 1e5) == -1
+    assert w.ground_material(*p) == Material.ASPHALT
     png = plot_topdown(w, path_xy=r.xy, out=tmp_path / "top.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -143,16 +144,8 @@ def _tee(width=6.0):
 
 
 def _surface(world, xy):
-    """The material seen from above at each xy."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(world.vertices), o3d.core.Tensor(world.triangles.astype(np.uint32)))
-    xy = np.atleast_2d(xy)
-    rays = np.zeros((len(xy), 6), np.float32)
-    rays[:, :2], rays[:, 2], rays[:, 5] = xy, 50.0, -1.0
-    hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
-    return [Material(int(world.material[h])) for h in hit]
+    """The drivable surface's material at one point."""
+    return Material(int(world.ground_material(*xy)))
 
 
 def test_junction_corner_is_the_kerb_arc_tangent_to_both_edges():
@@ -174,9 +167,9 @@ def test_junction_corner_is_the_kerb_arc_tangent_to_both_edges():
                curb_low_prob=0.0, driveway_prob=0.0)
     paved = build_world(net, seed=0, config=WorldConfig(kerb_radius=r, **cfg))
     bare = build_world(net, seed=0, config=WorldConfig(kerb_radius=0.0, **cfg))
-    assert _surface(paved, inside) == [Material.ASPHALT]
-    assert _surface(bare, inside) != [Material.ASPHALT]
-    assert _surface(paved, beyond) == [Material.SIDEWALK]  # behind the kerb
+    assert _surface(paved, inside) == Material.ASPHALT
+    assert _surface(bare, inside) != Material.ASPHALT
+    assert _surface(paved, beyond) == Material.SIDEWALK  # behind the kerb
     assert paved.ground_z(*(c.arc[len(c.arc) // 2] - 0.3 * u)) == pytest.approx(0.15, abs=0.025)
     # the roads' own curbs do not run on across the paved corner
     tri = paved.vertices[paved.triangles]
@@ -188,39 +181,17 @@ def test_junction_corner_is_the_kerb_arc_tangent_to_both_edges():
 def test_expert_junction_paths_stay_on_the_carriageway():
     """The junction tour's lane paths, with the car's sides (+-0.9 m), run on asphalt at every
     junction of the test track: the kerb radius holds the expert's turns."""
-    import open3d as o3d
     import tempfile
 
     from lidarnav.eval.closed_loop import Town
-    from lidarnav.eval.scenarios import intersection_scenarios
+    from lidarnav.eval.scenarios import intersection_scenarios, junction_surface
 
     scs = list(intersection_scenarios(4))
     t = Town.load(scs[0].write_town(Path(tempfile.mkdtemp())))
     graph = t.network.graph()
     plans = [p for sc in scs for p, _ in sc.plan(graph)]
-
-    def metres_off(world):
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(world.vertices), o3d.core.Tensor(world.triangles.astype(np.uint32)))
-        worst = {}
-        for path in plans:
-            s = np.arange(0.0, path.length, 0.5)
-            xy = np.array([path.at(v)[0] for v in s])
-            h = np.interp(s, path.s, np.unwrap(path.heading))
-            off = np.zeros(len(s), bool)
-            for lateral in (-0.9, 0.0, 0.9):
-                q = xy + lateral * np.column_stack([-np.sin(h), np.cos(h)])
-                rays = np.zeros((len(s), 6), np.float32)
-                rays[:, :2], rays[:, 2], rays[:, 5] = q, 100.0, -1.0
-                hit = scene.cast_rays(o3d.core.Tensor(rays))["primitive_ids"].numpy()
-                mat = world.material[np.minimum(hit, len(world.material) - 1)]
-                off |= (hit >= len(world.material)) | ~np.isin(mat, [Material.ASPHALT, Material.MARKING])
-            for j in path.junctions:
-                key = (j.node, round(j.turn, 1))
-                worst[key] = max(worst.get(key, 0.0), 0.5 * off[np.abs(s - j.s) <= 20.0].sum())
-        return np.array(list(worst.values()))
-
-    paved = metres_off(t.world)
-    bare = metres_off(build_world(t.network, seed=t.world.seed, config=WorldConfig(kerb_radius=0.0)))
+    paved = np.array(list(junction_surface(t.world, plans).values()))
+    bare = build_world(t.network, seed=t.world.seed, config=WorldConfig(kerb_radius=0.0))
+    bare = np.array(list(junction_surface(bare, plans).values()))
     assert (bare > 5.0).sum() >= 5  # without kerb radii the sharp right turns cross sidewalk and grass
     assert paved.max() <= 2.5 and paved.sum() <= 0.1 * bare.sum()

@@ -151,6 +151,28 @@ def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list
     return route
 
 
+def junction_surface(world, paths: Sequence[LanePath], half_width: float = 0.9,
+                     within_m: float = 20.0, step: float = 0.5) -> dict[tuple[int, int], float]:
+    """Metres of each junction passage where the expert's lane path, or a car's side `half_width`
+    off it, is not on asphalt or marking, within `within_m` of the junction; keyed by (node, turn
+    in whole degrees, left +), the worst passage of each. A check of the world against the expert."""
+    from lidarnav.sim.world import Material
+
+    worst: dict[tuple[int, int], float] = {}
+    for path in paths:
+        s = np.arange(0.0, path.length, step)
+        xy = np.array([path.at(v)[0] for v in s])
+        h = np.interp(s, path.s, np.unwrap(path.heading))
+        off = np.zeros(len(s), bool)
+        for side in (-half_width, 0.0, half_width):
+            q = xy + side * np.column_stack([-np.sin(h), np.cos(h)])
+            off |= ~np.isin(world.ground_material(q[:, 0], q[:, 1]), [Material.ASPHALT, Material.MARKING])
+        for j in path.junctions:
+            key = (j.node, round(math.degrees(j.turn)))
+            worst[key] = max(worst.get(key, 0.0), step * float(off[np.abs(s - j.s) <= within_m].sum()))
+    return worst
+
+
 def failure_tag(faults: FaultConfig | None) -> str:
     """How a run's LiDAR failures are named in scenarios and tables: none, every50m, every50m-10f
     (the failure length in frames, when it is not the default), every50m-blackout (the kinds,

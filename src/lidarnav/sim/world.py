@@ -394,8 +394,8 @@ class World:
         return np.isin(self.material, [Material.GROUND, Material.ASPHALT, Material.MARKING,
                                        Material.SIDEWALK, Material.CURB])
 
-    def ground_z(self, x, y) -> np.ndarray:
-        """Height of the drivable surface (road, sidewalk or ground) below (x, y); NaN off the world."""
+    def _cast_down(self, x, y) -> tuple[np.ndarray, dict]:
+        """Rays straight down onto the drivable surface: the top height and open3d's answer."""
         import open3d as o3d
 
         if self._ground_scene is None:
@@ -403,13 +403,25 @@ class World:
             scene = o3d.t.geometry.RaycastingScene()
             scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(sel.astype(np.uint32)))
             self._ground_scene = scene
-        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         top = float(self.vertices[:, 2].max()) + 10.0
         rays = np.zeros((x.size, 6), np.float32)
         rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = x.ravel(), y.ravel(), top, -1.0
-        t = self._ground_scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
-        t = t.reshape(x.shape)
+        return top, self._ground_scene.cast_rays(o3d.core.Tensor(rays))
+
+    def ground_z(self, x, y) -> np.ndarray:
+        """Height of the drivable surface (road, sidewalk or ground) below (x, y); NaN off the world."""
+        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+        top, hit = self._cast_down(x, y)
+        t = hit["t_hit"].numpy().astype(np.float64).reshape(x.shape)
         return np.where(np.isfinite(t), top - t, np.nan)
+
+    def ground_material(self, x, y) -> np.ndarray:
+        """`Material` of the drivable surface below (x, y) (int array); -1 off the world."""
+        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+        _, hit = self._cast_down(x, y)
+        i = hit["primitive_ids"].numpy().astype(np.int64).reshape(x.shape)
+        on = i < int(self.ground.sum())  # open3d marks a miss with the largest id
+        return np.where(on, self.material[self.ground][np.where(on, i, 0)].astype(np.int64), -1)
 
     def sensor_pose(self, x: float, y: float, yaw: float, wheelbase: float = 2.7) -> tuple[float, ...]:
         """pose_on_ground of a car whose rear axle is at (x, y): the LiDAR stands above the car's
