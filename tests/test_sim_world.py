@@ -103,7 +103,7 @@ def test_world_from_town(track, tmp_path):
     x, y, z, yaw, pitch, roll = w.pose_on_ground(*p, np.arctan2(t[1], t[0]))
     assert abs(pitch) < 1e-3 and abs(roll) < 1e-3 and z == pytest.approx(z_centre)
     assert np.isnan(w.ground_z(1e5, 1e5)) and w.ground_material(1e5, 1e5) == -1
-    assert w.ground_material(*p) == Material.ASPHALT
+    assert w.ground_material(*(p + n)) == Material.ASPHALT
     png = plot_topdown(w, path_xy=r.xy, out=tmp_path / "top.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
