@@ -114,6 +114,34 @@ def test_safety_driver_puts_the_car_back_on_the_centre_line(town, path):
     assert len(stop.interventions) == 1 and len(stop.t) < len(ep.t)
 
 
+def test_safety_driver_hands_back_in_a_bend_with_the_wheels_turned(town, path):
+    """On a 25 m right-hand arc a car steering left is taken over; each hand-back leaves its
+    wheels at the arc's curvature, so a controller that then steers the arc stays on it."""
+    kappa = -1.0 / 25.0
+    (x0, y0), yaw0 = path.at(0.0)
+    s = np.arange(0.0, 60.0, 0.5)
+    heading = yaw0 + kappa * s
+    xy = np.column_stack([x0 + (np.sin(heading) - np.sin(yaw0)) / kappa, y0 - (np.cos(heading) - np.cos(yaw0)) / kappa])
+    arc = LanePath(path.nodes, xy, s, heading, np.full(len(s), kappa), [], xy)
+
+    class LeftThenArc(Constant):
+        def __init__(self):
+            super().__init__(0.05)
+            self.wheels = []  # the car's curvature at the first frame after each hand-back
+
+        def control(self, frame):
+            if self.resets > len(self.wheels):
+                self.wheels.append(frame.truth.curvature)
+                self.kappa = kappa  # from the first hand-back on, steer the arc
+            return self.kappa
+
+    ctrl = LeftThenArc()
+    ep = run_episode(town, arc, ctrl, seed=0, config=LoopConfig(faults=None), distance_m=40.0)
+    assert len(ep.interventions) == 1 and ctrl.wheels == [pytest.approx(kappa)]
+    after = np.flatnonzero(ep.t > ep.interventions[0][0])
+    assert np.abs(ep.offset[after]).max() < 0.1  # on the arc from the hand-back on (to the path chords)
+
+
 class StandIn(nn.Module):
     """A tiny untrained hybrid policy: only the wiring is under test here."""
 

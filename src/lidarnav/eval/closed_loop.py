@@ -6,7 +6,8 @@ GPS/INS fix of the OXTS packet. The controller turns them into a curvature comma
 speed follows the route's curvature speed profile (the policy steers only, as in the paper).
 The safety driver watches the car: when it is more than `max_offset` m from the lane centre or
 heads off by more than `max_heading` (metrics.needs_intervention), it puts the car back on the
-centre line, aligned with the lane, and resets the controller (fusion and EKF), telling it how far
+centre line, aligned with the lane and its wheels turned to the lane's curvature (as a driver hands
+back in a bend), and resets the controller (fusion and EKF), telling it how far
 the car was moved, as a real car's odometry logs the takeover drive (the map localiser carries
 its estimate along); driving goes on (or the episode ends, for recovery trials).
 
@@ -243,7 +244,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                 break
             (px, py), th = path.at(progress)
             moved = np.array([px - state.x, py - state.y])
-            state = car.place(float(px), float(py), th)
+            state = car.place(float(px), float(py), th, curvature=float(np.interp(progress, path.s, path.curvature)))
             controller.reset(moved)
             offset, heading_error = 0.0, 0.0
         speed = speed_driver.act(state).speed
