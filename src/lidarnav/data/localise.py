@@ -10,8 +10,9 @@ survey). Two parts:
 - `RoadSurfaceRegistration.measure`: the scan's ground returns, their intensity corrected for
   the angle of incidence on flat ground, mark each cell of a heading-up grid as asphalt (dark)
   or not (sidewalk, verge, curb); the map's carriageways (each road at its OSM width, and the
-  junction corners paved out to `kerb_radius_m`, `data.corners`) are drawn on the same grid; the correlation of the two over translations gives a likelihood, whose mean
-  and covariance are the measurement. The heading comes from the INS (good to 0.1 deg), so only
+  junction corners paved out to `kerb_radius_m`, `data.corners`) are drawn on the same grid;
+  the correlation of the two over translations gives a likelihood, whose mean and covariance
+  are the measurement. The heading comes from the INS (good to 0.1 deg), so only
   the translation is searched. Along a straight road the likelihood is flat along it and the
   covariance says so.
 - `MapLocaliser`: a linear Kalman filter over the GPS reference point's position p and the GPS
