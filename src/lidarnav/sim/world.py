@@ -122,6 +122,8 @@ class RoadClearance:
             groups.setdefault(round(r.width / 2, 3), []).append(_resample(r.xy, spacing))
         self._trees = [(hw, cKDTree(np.concatenate(p))) for hw, p in groups.items()]
         self._corners = list(corners)
+        self._corner_xy = np.array([c.corner for c in self._corners]).reshape(-1, 2)
+        self._corner_reach = np.array([c.reach + 3.0 for c in self._corners])
 
     def __call__(self, xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
@@ -130,9 +132,12 @@ class RoadClearance:
             d, _ = tree.query(xy)
             np.minimum(out, d - hw, out=out)
         if self._corners and len(xy):
+            # only the corners within reach of the points' bounding box can lower their clearance
+            gap = np.maximum(np.maximum(xy.min(0) - self._corner_xy, self._corner_xy - xy.max(0)), 0.0)
             near = cKDTree(xy)
-            for c in self._corners:
-                i = np.asarray(near.query_ball_point(c.corner, c.reach + 3.0), dtype=np.int64)
+            for k in np.flatnonzero(np.linalg.norm(gap, axis=1) <= self._corner_reach):
+                c = self._corners[k]
+                i = np.asarray(near.query_ball_point(c.corner, self._corner_reach[k]), dtype=np.int64)
                 if len(i):
                     out[i] = np.minimum(out[i], c.clearance(xy[i]))
         return out
@@ -420,8 +425,9 @@ class World:
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         _, hit = self._cast_down(x, y)
         i = hit["primitive_ids"].numpy().astype(np.int64).reshape(x.shape)
-        on = i < int(self.ground.sum())  # open3d marks a miss with the largest id
-        return np.where(on, self.material[self.ground][np.where(on, i, 0)].astype(np.int64), -1)
+        material = self.material[self.ground].astype(np.int64)  # the cast's triangles, in its order
+        on = i < len(material)  # open3d marks a miss with the largest id
+        return np.where(on, material[np.where(on, i, 0)], -1)
 
     def sensor_pose(self, x: float, y: float, yaw: float, wheelbase: float = 2.7) -> tuple[float, ...]:
         """pose_on_ground of a car whose rear axle is at (x, y): the LiDAR stands above the car's
@@ -560,7 +566,7 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
         out = (c.arc - c.centre) / c.radius  # radial, towards the road: the sidewalk lies at negative offsets
         sw = min(rng.uniform(*cfg.sidewalk_width), 0.6 * c.radius)
         verge = min(cfg.verge_width, 0.9 * c.radius - sw)
-        v, f = _strip(c.arc, out, 0.0, 0.0, 0.0, curb, terrain, keep=clear(c.arc[:-1] / 2 + c.arc[1:] / 2) > -0.05)
+        v, f = _strip(c.arc, out, 0.0, 0.0, 0.0, curb, terrain, keep=clear(_quad_centres(c.arc, out, 0.0, 0.0)) > -0.05)
         mesh.add(v, f, Material.CURB)
         walk_ok = clear(_quad_centres(c.arc, out, 0.0, -sw)) > 0.0
         v, f = _strip(c.arc, out, 0.0, -sw, curb, curb, terrain, keep=walk_ok)
