@@ -85,12 +85,15 @@ def main() -> int:
     for name, mask in (("all", np.ones(len(r), bool)), ("near_junctions", near), ("elsewhere", ~near)):
         out[name] = {"frames": int(mask.sum()),
                      "localised_rms_along_m": rms(0, mask), "localised_rms_across_m": rms(1, mask),
+                     "localised_mean_along_m": float(r[mask, 0].mean()),
+                     "localised_mean_across_m": float(r[mask, 1].mean()),
                      "gps_rms_along_m": rms(2, mask), "gps_rms_across_m": rms(3, mask),
                      "localised_p95_along_m": float(np.percentile(np.abs(r[mask, 0]), 95))}
     for name in ("all", "near_junctions", "elsewhere"):
         o = out[name]
         print(f"{name:15s} {o['frames']:5d} frames: along {o['localised_rms_along_m']:.2f} m (95 %: "
-              f"{o['localised_p95_along_m']:.2f}), across {o['localised_rms_across_m']:.2f} m; "
+              f"{o['localised_p95_along_m']:.2f}; mean {o['localised_mean_along_m']:+.2f}), across "
+              f"{o['localised_rms_across_m']:.2f} m (mean {o['localised_mean_across_m']:+.2f}); "
               f"GPS {o['gps_rms_along_m']:.2f} / {o['gps_rms_across_m']:.2f} m")
     print(f"registrations taken in {out['registrations_taken']:.0%} of frames, {out['step_ms_median']:.1f} ms a frame (median)")
     if args.json:

@@ -166,3 +166,17 @@ def test_config_refuses_bad_values():
         LocaliserConfig(cell_m=0)
     with pytest.raises(ValueError):
         LocaliserConfig(min_range_m=30.0, max_range_m=20.0)
+
+
+def test_odometry_step_follows_a_braking_arc_to_the_closed_form():
+    # braking at 2 m/s^2 from 10 m/s round a 20 m radius arc for 4 s, from a first fix on the
+    # truth and nothing after: the position is dead reckoning alone. Taking each step at the
+    # frame's own speed and heading would fall 0.4 m behind and 0.2 m inside by the end.
+    radius, v0, decel, dt = 20.0, 10.0, 2.0, 0.1
+    loc = MapLocaliser(None)
+    for i in range(41):
+        t = i * dt
+        s = v0 * t - decel * t * t / 2.0
+        truth = radius * np.array([math.sin(s / radius), 1.0 - math.cos(s / radius)])
+        got = loc.step(t, v0 - decel * t, s / radius, truth if i == 0 else None)
+    assert np.linalg.norm(got - truth) < 0.02

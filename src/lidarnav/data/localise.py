@@ -202,6 +202,7 @@ class MapLocaliser:
         self.state: np.ndarray | None = None
         self.cov: np.ndarray | None = None
         self._t: float | None = None
+        self._motion: tuple[float | None, float] | None = None  # the last step's speed and heading
         self._gps_prior = (np.zeros(2), np.eye(2) * config.gps_sigma_m ** 2)  # b and its covariance
         self.last: Registration | None = None  # the last registration taken in, for reports
 
@@ -215,11 +216,11 @@ class MapLocaliser:
             moved = np.asarray(moved, dtype=np.float64)
             self.state[:2] += moved
             self.cov[:2, :2] += np.eye(2) * (self.config.odometry_error * float(np.linalg.norm(moved))) ** 2
-            self.last = None
+            self._motion, self.last = None, None  # placed anew: no motion from before the move
             return
         if self.state is not None:
             self._gps_prior = (self.state[2:].copy(), self.cov[2:, 2:].copy())
-        self.state, self.cov, self._t, self.last = None, None, None, None
+        self.state, self.cov, self._t, self._motion, self.last = None, None, None, None, None
 
     def _start(self, fix: np.ndarray) -> None:
         b, p_bb = self._gps_prior
@@ -228,9 +229,15 @@ class MapLocaliser:
         self.cov = np.block([[p_pp, -p_bb], [-p_bb, p_bb]])
 
     def _predict(self, dt: float, speed: float | None, heading: float) -> None:
+        # The step runs from the last frame's motion to this one's: the mean speed and the mean
+        # heading (the trapezoid rule, as labels.travelled_distance). This frame's speed alone
+        # falls short all through a braking run-up to a junction (0.01 m a frame at 2 m/s^2).
         c = self.config
-        moved = 0.0 if speed is None or not math.isfinite(speed) else max(speed, 0.0) * dt
-        self.state[:2] += moved * np.array([math.cos(heading), math.sin(heading)])
+        last_speed, last_heading = self._motion if self._motion is not None else (speed, heading)
+        speeds = [max(v, 0.0) for v in (speed, last_speed) if v is not None and math.isfinite(v)]
+        moved = float(np.mean(speeds)) * dt if speeds else 0.0
+        mean_heading = last_heading + 0.5 * math.remainder(heading - last_heading, 2.0 * math.pi)
+        self.state[:2] += moved * np.array([math.cos(mean_heading), math.sin(mean_heading)])
         keep = math.exp(-dt / c.gps_tau_s)
         f = np.eye(4)
         f[2:, 2:] *= keep
@@ -268,7 +275,7 @@ class MapLocaliser:
             if t < self._t:
                 raise ValueError(f"localiser time went back: {t} after {self._t}")
             self._predict(t - self._t, speed, heading)
-        self._t = t
+        self._t, self._motion = t, (speed, heading)
         gps_h = np.hstack([np.eye(2), np.eye(2)])
         if have_fix:
             self._update(np.asarray(fix, dtype=np.float64), gps_h, np.eye(2) * c.gps_jitter_m ** 2)
