@@ -11,6 +11,7 @@ from lidarnav.data.osm import read_osm  # noqa: E402
 from lidarnav.sim.driver import DriverParams  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
 from lidarnav.sim.simulate import simulate_drive  # noqa: E402
+from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
 
 SPARSE = LidarConfig(azimuth_steps=120)  # a thin scan keeps the test quick
 
@@ -82,3 +83,12 @@ def test_seek_turns_reaches_the_route_planner(tmp_path):
     # no town corner turns by 179 deg: the planner refuses, so the option got through
     with pytest.raises(ValueError, match="no corner"):
         simulate_drive(3, tmp_path / "sharp", km=0.05, seed=2, lidar_config=SPARSE, seek_turn_deg=179.0, progress=False)
+
+
+def test_town_spec_makes_the_procedural_town(tmp_path):
+    diagonals = TownSpec(diagonal_prob=0.6)
+    s = simulate_drive(3, tmp_path / "drive", km=0.01, seed=1, lidar_config=SPARSE, town_spec=diagonals, progress=False)
+    logged = Drive(s.out).map_path.read_bytes()
+    assert logged == write_town(tmp_path / "spec.osm", 3, "train", diagonals).read_bytes()
+    plain = read_osm(write_town(tmp_path / "plain.osm", 3, "train"))
+    assert len(read_osm(Drive(s.out).map_path).roads) > len(plain.roads)  # the diagonal streets

@@ -14,7 +14,7 @@ import argparse
 import math
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from lidarnav.data.osm import read_osm
 from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor
+from lidarnav.sim.town import TownSpec, write_town
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 from lidarnav.sim.world import build_world, plot_topdown
 
@@ -62,7 +63,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
                    lidar_config: LidarConfig = LidarConfig(),
                    driver_params: DriverParams = DriverParams(),
                    gps_sigma: float = GPS_SIGMA_M, seek_turn_deg: float | None = None,
-                   progress: bool = True) -> SimulationSummary:
+                   town_spec: TownSpec = TownSpec(), progress: bool = True) -> SimulationSummary:
     """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
 
     The drive ends early when the route does (a one-way trap in a real map); the summary says
@@ -70,10 +71,9 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     and all sensor noise: the same arguments give the same bits. `gps_sigma`: the logged GPS
     fixes' error (m per axis, sensors.CoarseGps). `seek_turn_deg`: plan the route through the
     corners that turn by at least that many degrees (driver.random_route's seek_turn).
+    `town_spec`: how a procedural town (an integer `town`) is generated.
     """
     from tqdm import tqdm
-
-    from lidarnav.sim.town import write_town
 
     if not km > 0:
         raise ValueError(f"km must be positive, got {km}")
@@ -82,7 +82,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     rng_route, rng_driver, rng_imu, rng_gps, rng_lidar = streams
     with tempfile.TemporaryDirectory() as tmp:
         if isinstance(town, int) or str(town).lstrip("-").isdigit():
-            osm = write_town(Path(tmp) / "town.osm", int(town), "train")
+            osm = write_town(Path(tmp) / "town.osm", int(town), "train", town_spec)
         else:
             source = Path(town)
             if not source.is_file():
@@ -125,7 +125,8 @@ def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
-                       gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns)
+                       gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns,
+                       town_spec=replace(TownSpec(), diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")
@@ -154,4 +155,7 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seek-turns", type=float, default=None, metavar="DEG",
                    help="plan the route through the town's corners that turn by at least DEG degrees, "
                         "for data with the sharp corners a random route seldom drives (default: a random route)")
+    p.add_argument("--diagonals", type=float, default=TownSpec.diagonal_prob, metavar="SHARE",
+                   help="share of a procedural town's blocks crossed by a diagonal street (default "
+                        "%(default)s); where a diagonal meets the lattice it makes the acute corners")
     p.set_defaults(func=_run)
