@@ -92,3 +92,5 @@ def test_town_spec_makes_the_procedural_town(tmp_path):
     assert logged == write_town(tmp_path / "spec.osm", 3, "train", diagonals).read_bytes()
     plain = read_osm(write_town(tmp_path / "plain.osm", 3, "train"))
     assert len(read_osm(Drive(s.out).map_path).roads) > len(plain.roads)  # the diagonal streets
+    with pytest.raises(ValueError, match="shares"):
+        TownSpec(diagonal_prob=1.5)

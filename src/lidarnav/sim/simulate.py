@@ -14,7 +14,7 @@ import argparse
 import math
 import os
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -126,7 +126,7 @@ def _run(args: argparse.Namespace) -> int:
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
                        gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns,
-                       town_spec=replace(TownSpec(), diagonal_prob=args.diagonals))
+                       town_spec=TownSpec(diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
           f"simulated to {s.out} ({share}); top-down view: {s.out / 'town.png'}")

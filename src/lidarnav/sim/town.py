@@ -42,6 +42,11 @@ class TownSpec:
     houses: bool = True
     vertex_spacing: float = 5.0  # metres between OSM nodes along a street
 
+    def __post_init__(self) -> None:
+        shares = {k: getattr(self, k) for k in ("curve_prob", "drop_prob", "diagonal_prob")}
+        if not all(0.0 <= v <= 1.0 for v in shares.values()):
+            raise ValueError(f"a town's shares must lie in [0, 1], got {shares}")
+
 
 TRACK_SPEC = TownSpec(cols=5, rows=4, drop_prob=0.1, diagonal_prob=0.25)
 
