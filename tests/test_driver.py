@@ -359,3 +359,14 @@ def test_corner_seeking_route_takes_every_sharp_corner():
     assert max(plain) < len(sharp)
     with pytest.raises(ValueError, match="no corner"):
         random_route(_grid(), np.random.default_rng(0), 1000.0, seek_turn=math.radians(130.0))
+
+
+def test_corner_seeking_route_keeps_to_one_side():
+    g = _grid(extra=[_road(99, [1, 12], [(0.0, 0.0), (80.0, 80.0)])])
+    sharp = _corner_moves(g, math.radians(130.0))
+    lefts = {c for c in sharp if junction_turn(g, *c) > 0}
+    assert lefts and lefts != sharp  # the diagonal makes sharp corners both ways
+    route = random_route(g, np.random.default_rng(0), 5000.0, seek_turn=math.radians(130.0), seek_side="left")
+    assert lefts <= _moves(route)
+    with pytest.raises(ValueError, match="seek_side"):
+        random_route(g, np.random.default_rng(0), 1000.0, seek_turn=math.radians(130.0), seek_side="up")

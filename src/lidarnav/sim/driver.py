@@ -319,8 +319,12 @@ def drivable_core(graph):
     return core
 
 
+SEEK_SIDES = {"both": 0.0, "left": 1.0, "right": -1.0}  # the sign of the turns a corner-seeking route takes
+
+
 def random_route(graph, rng: np.random.Generator, length_m: float, start: int | None = None,
-                 max_turn: float | None = None, seek_turn: float | None = None) -> list[int]:
+                 max_turn: float | None = None, seek_turn: float | None = None,
+                 seek_side: str = "both") -> list[int]:
     """A random walk over the graph's nodes of at least length_m metres, never turning back.
 
     Runs inside the 2-core of the undirected graph (no dead-end branches), so a next road other
@@ -332,18 +336,23 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
     With `seek_turn` (rad) it is a drive planned through the town's sharp corners, which a random
     walk seldom takes: it heads for the nearest corner move (u, v, w) turning by at least that,
     takes it, and goes on to the next, each once before any again (ties drawn from rng).
+    `seek_side` ("left", "right" or "both") keeps only the corners turning that way.
     """
     import networkx as nx
 
     core = drivable_core(graph)
     allowed = set(core.nodes)
     corners: set[tuple[int, int, int]] = set()
+    if seek_side not in SEEK_SIDES:
+        raise ValueError(f"seek_side must be one of {', '.join(SEEK_SIDES)}, got {seek_side!r}")
     if seek_turn is not None:
+        sign = SEEK_SIDES[seek_side]
         corners = {(u, v, w) for v in allowed for u in graph.predecessors(v) for w in graph.successors(v)
                    if u in allowed and w in allowed and len({u, v, w}) == 3
-                   and abs(junction_turn(graph, u, v, w)) >= seek_turn}
+                   and abs(turn := junction_turn(graph, u, v, w)) >= seek_turn and turn * sign >= 0}
         if not corners:
-            raise ValueError(f"the town has no corner turning by {math.degrees(seek_turn):.0f} deg or more")
+            side = "" if seek_side == "both" else f" {seek_side}"
+            raise ValueError(f"the town has no{side} corner turning by {math.degrees(seek_turn):.0f} deg or more")
         hops = dict(nx.all_pairs_shortest_path_length(core))
     todo = set(corners)
     nodes_sorted = sorted(allowed)

@@ -21,7 +21,7 @@ import numpy as np
 
 from lidarnav.data.drive import DriveWriter
 from lidarnav.data.osm import read_osm
-from lidarnav.sim.driver import DriverParams, ExpertDriver, lane_path, random_route
+from lidarnav.sim.driver import SEEK_SIDES, DriverParams, ExpertDriver, lane_path, random_route
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor
 from lidarnav.sim.town import TownSpec, write_town
@@ -63,14 +63,15 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
                    lidar_config: LidarConfig = LidarConfig(),
                    driver_params: DriverParams = DriverParams(),
                    gps_sigma: float = GPS_SIGMA_M, seek_turn_deg: float | None = None,
-                   town_spec: TownSpec = TownSpec(), progress: bool = True) -> SimulationSummary:
+                   seek_side: str = "both", town_spec: TownSpec = TownSpec(), progress: bool = True) -> SimulationSummary:
     """Simulate a drive of about `km` kilometres in `town` (seed or OSM file) into folder `out`.
 
     The drive ends early when the route does (a one-way trap in a real map); the summary says
     how far it went. `seed` fixes the world details, the route, the driver's steering disturbance
     and all sensor noise: the same arguments give the same bits. `gps_sigma`: the logged GPS
     fixes' error (m per axis, sensors.CoarseGps). `seek_turn_deg`: plan the route through the
-    corners that turn by at least that many degrees (driver.random_route's seek_turn).
+    corners that turn by at least that many degrees, towards `seek_side` (driver.random_route's
+    seek_turn and seek_side).
     `town_spec`: how a procedural town (an integer `town`) is generated.
     """
     from tqdm import tqdm
@@ -93,7 +94,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
         graph = net.graph()
         path = lane_path(graph, random_route(
             graph, rng_route, 1000.0 * km + 2 * driver_params.max_lookahead,
-            seek_turn=None if seek_turn_deg is None else math.radians(seek_turn_deg)))
+            seek_turn=None if seek_turn_deg is None else math.radians(seek_turn_deg), seek_side=seek_side))
         route_lat, route_lon = net.projection.to_latlon(path.centreline[:, 0], path.centreline[:, 1])
         writer = DriveWriter(out, map_osm=osm, route_latlon=np.stack([route_lat, route_lon], 1))
     lidar = LidarSensor(world, lidar_config)
@@ -125,7 +126,7 @@ def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
-                       gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns,
+                       gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns, seek_side=args.seek_side,
                        town_spec=TownSpec(diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
     print(f"wrote {s.frames} frames, {s.distance_m / 1000:.2f} km in {s.duration_s:.0f} s "
@@ -155,6 +156,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seek-turns", type=float, default=None, metavar="DEG",
                    help="plan the route through the town's corners that turn by at least DEG degrees, "
                         "for data with the sharp corners a random route seldom drives (default: a random route)")
+    p.add_argument("--seek-side", choices=sorted(SEEK_SIDES), default="both",
+                   help="with --seek-turns, only the corners turning this way (default %(default)s)")
     p.add_argument("--diagonals", type=float, default=TownSpec.diagonal_prob, metavar="SHARE",
                    help="share of a procedural town's blocks crossed by a diagonal street (default "
                         "%(default)s); where a diagonal meets the lattice it makes the acute corners")
