@@ -125,7 +125,8 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
 def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
-                                                  swerve_every=args.swerve_every, swerve_in_turns=args.swerve_in_turns),
+                                                  swerve_every=args.swerve_every, swerve_curvature=args.swerve_curvature,
+                                                  swerve_in_turns=args.swerve_in_turns),
                        gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns, seek_side=args.seek_side,
                        town_spec=TownSpec(diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
@@ -149,6 +150,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--swerve-every", type=float, default=DriverParams.swerve_every, metavar="M",
                    help="swerve off the lane centre about every M metres and recover, for recovery data "
                         "(the swerves are labelled junk; default %(default)s: never)")
+    p.add_argument("--swerve-curvature", type=float, default=DriverParams.swerve_curvature, metavar="1/M",
+                   help="the largest curvature a swerve holds for its second (default %(default)s; each "
+                        "swerve draws 0.4-1 of it): at 5 m/s, 0.2 turns the car by up to 27 deg")
     p.add_argument("--swerve-in-turns", action="store_true",
                    help="swerves also in turns: the turn steered too little or too tight for a moment, then recovered")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
