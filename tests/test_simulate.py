@@ -83,6 +83,9 @@ def test_seek_turns_reaches_the_route_planner(tmp_path):
     # no town corner turns by 179 deg: the planner refuses, so the option got through
     with pytest.raises(ValueError, match="no corner"):
         simulate_drive(3, tmp_path / "sharp", km=0.05, seed=2, lidar_config=SPARSE, seek_turn_deg=179.0, progress=False)
+    with pytest.raises(ValueError, match="no left corner"):
+        simulate_drive(3, tmp_path / "sharp", km=0.05, seed=2, lidar_config=SPARSE, seek_turn_deg=179.0,
+                       seek_side="left", progress=False)
 
 
 def test_town_spec_makes_the_procedural_town(tmp_path):
