@@ -294,6 +294,7 @@ def test_swerves_leave_the_lane_centre_and_recover_with_the_swerve_labelled_junk
     lateral = np.array([c.lateral for c, _ in log])
     kappa = np.array([c.curvature for c, _ in log])
     s = np.array([c.s for c, _ in log])
+    yaw = np.array([math.remainder(state.yaw, 2 * math.pi) for _, state in log])
     junk = np.array([c.maneuver == "junk" for c, _ in log])
     # a swerve holds one curvature for swerve_s (pure pursuit never repeats itself exactly)
     held = np.flatnonzero(np.abs(np.diff(kappa)) < 1e-12) + 1
@@ -303,6 +304,8 @@ def test_swerves_leave_the_lane_centre_and_recover_with_the_swerve_labelled_junk
         start, end = run[0] - 1, run[-1]
         assert junk[start:end + 1].all()
         assert junk[(s > s[start] - params.swerve_margin) & (s < s[start])].all()  # labels that hold it
+        turning_back = end + 1 + np.argmax(np.abs(yaw[end + 1:]) < np.abs(yaw[end:-1]))  # the path runs east
+        assert junk[end:turning_back].all() and not junk[turning_back]  # the steering unwinding is junk too
         after = np.abs(lateral[end:end + 40])
         assert after.max() > 0.4  # well beyond the gentle disturbance (0.2 m std)
         if end + 80 < len(log):

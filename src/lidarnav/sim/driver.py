@@ -408,7 +408,9 @@ class DriverParams:
     # Swerves: every ~swerve_every m (0: never), outside turns, the driver holds a curvature of
     # up to +-swerve_curvature for swerve_s, then steers back: the log holds recoveries from
     # offsets and headings that the gentle disturbance never reaches. The swerve itself and the
-    # swerve_margin m before it (whose future labels contain it) are labelled junk.
+    # swerve_margin m before it (whose future labels contain it) are labelled junk, and so are the
+    # frames after it while the car still turns away from the path: the steering unwinds at its
+    # rate limit, and until it has, the logged path (the label) goes on with the swerve.
     # With swerve_in_turns, a swerve that falls in a turn steers the pursuit's curvature times a
     # factor instead: U(0, 0.5) (turning late) or U(1.5, 2) (turning tight), so that the log also
     # holds recoveries inside turns.
@@ -449,6 +451,7 @@ class ExpertDriver:
         self.s = 0.0
         self.speed_profile = self._speed_profile()
         self._swerve_frames, self._swerve_kappa, self._swerve_factor = 0, 0.0, None
+        self._unwinding, self._heading_err = False, 0.0
         self._next_swerve = self._schedule_swerve(0.0)
         turn = np.zeros(len(path.s), dtype=bool)
         for j in path.junctions:
@@ -500,17 +503,21 @@ class ExpertDriver:
                 self._swerve_kappa = p.swerve_curvature * self.rng.uniform(0.4, 1.0) * self.rng.choice((-1.0, 1.0))
                 self._swerve_factor = (self.rng.uniform(0.0, 0.5) if self.rng.random() < 0.5
                                        else self.rng.uniform(1.5, 2.0)) if in_turn else None
+        heading_err = math.remainder(state.yaw - heading, 2 * math.pi)
+        if self._unwinding and abs(heading_err) < abs(self._heading_err):
+            self._unwinding = False  # turning back: the labels from here on are the recovery
+        self._heading_err = heading_err
         swerving = self._swerve_frames > 0
         if swerving:
             kappa = self._swerve_kappa if self._swerve_factor is None else pursuit * self._swerve_factor
             self._swerve_frames -= 1
             if self._swerve_frames == 0:
                 self._next_swerve = self._schedule_swerve(self.s)
+                self._unwinding = True
         # speed: the profile a little ahead, to cover the actuation latency
         i = min(int(np.searchsorted(self.path.s, self.s + state.speed * 0.5)), len(self.path.s) - 1)
-        heading_err = abs(math.remainder(state.yaw - heading, 2 * math.pi))
-        if (swerving or self.s >= self._next_swerve - p.swerve_margin or abs(lateral) > p.junk_offset
-                or heading_err > p.junk_heading or state.speed < 1.0):
+        if (swerving or self._unwinding or self.s >= self._next_swerve - p.swerve_margin
+                or abs(lateral) > p.junk_offset or abs(heading_err) > p.junk_heading or state.speed < 1.0):
             label = "junk"
         elif self._in_turn(self.s):
             label = "turn"
