@@ -315,6 +315,24 @@ def test_swerves_leave_the_lane_centre_and_recover_with_the_swerve_labelled_junk
     assert not any(c.maneuver == "junk" for c, _ in plain[50:])  # no swerves unless asked
 
 
+def test_drifts_hold_an_offset_left_of_the_lane_and_return_with_the_return_labelled():
+    path = lane_path(_cross(), [1, 0, 2])  # 240 m due east
+    params = DriverParams(drift_every=40.0, drift_offset=2.0, steer_noise_std=0.0)
+    log = _drive(path, seed=3, params=params)
+    lateral = np.array([c.lateral for c, _ in log])
+    junk = np.array([c.maneuver == "junk" for c, _ in log])
+    starts = np.flatnonzero(junk[1:] & ~junk[:-1]) + 1
+    assert len(starts) >= 2
+    for a in starts[:-1]:
+        b = a + np.argmax(~junk[a:])  # the first labelled frame after the drift: the return
+        assert 0.9 < lateral[b] < 2.1  # it stood up to 2 m left (1-2 m drawn)
+        assert np.abs(lateral[a:b]).max() < 2.1 and (lateral[a:b] > -0.1).all()  # to the left only
+        back = b + np.argmax(np.abs(lateral[b:]) < 0.3)
+        assert back > b and not junk[b:back].any()  # the whole way back is learnt from
+    plain = _drive(path, seed=3, params=DriverParams(steer_noise_std=0.0))
+    assert np.abs([c.lateral for c, _ in plain[20:]]).max() < 0.1
+
+
 def test_swerves_in_turns_steer_late_or_tight_and_the_turn_is_still_made():
     path = lane_path(_cross(), [1, 0, 3])  # a left turn
     (j,) = path.junctions

@@ -419,6 +419,14 @@ class DriverParams:
     swerve_s: float = 1.0
     swerve_margin: float = 12.0
     swerve_in_turns: bool = False
+    # Drifts: every ~drift_every m (0: never), outside turns, the driver steers for a line up to
+    # drift_offset m left of the lane centre (towards the middle of the road; on the right the
+    # kerb is a metre away) and holds it for drift_m m, then steers back. The log then holds
+    # returns from a standing offset with the heading straight, which swerves, already turning
+    # back as they pass through it, do not. The drift and the swerve_margin m before it are junk.
+    drift_every: float = 0.0
+    drift_offset: float = 2.0
+    drift_m: float = 20.0
     dt: float = 0.1
     turn_angle: float = math.radians(30.0)
     turn_before: float = 15.0
@@ -452,7 +460,9 @@ class ExpertDriver:
         self.speed_profile = self._speed_profile()
         self._swerve_frames, self._swerve_kappa, self._swerve_factor = 0, 0.0, None
         self._unwinding, self._heading_err = False, 0.0
-        self._next_swerve = self._schedule_swerve(0.0)
+        self._drift_end, self._drift_offset = -math.inf, 0.0
+        self._next_drift = self._schedule(params.drift_every, 0.0)
+        self._next_swerve = self._schedule(params.swerve_every, 0.0)
         turn = np.zeros(len(path.s), dtype=bool)
         for j in path.junctions:
             if abs(j.turn) > params.turn_angle:
@@ -467,11 +477,11 @@ class ExpertDriver:
             v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * p.brake * ds[i]))
         return v
 
-    def _schedule_swerve(self, after: float) -> float:
-        p = self.params
-        if p.swerve_every <= 0:
+    def _schedule(self, every: float, after: float) -> float:
+        """Where the next disturbance (swerve or drift) of one about every `every` m starts."""
+        if every <= 0:
             return math.inf
-        return after + p.swerve_margin + p.swerve_every * self.rng.uniform(0.5, 1.5)
+        return after + self.params.swerve_margin + every * self.rng.uniform(0.5, 1.5)
 
     def _in_turn(self, s: float) -> bool:
         return bool(self._turn[min(int(np.searchsorted(self.path.s, s)), len(self._turn) - 1)])
@@ -488,7 +498,17 @@ class ExpertDriver:
         keep = math.exp(-p.dt / p.steer_noise_tau)
         self.steer_noise = keep * self.steer_noise + p.steer_noise_std * math.sqrt(1 - keep * keep) * self.rng.normal()
         look = min(max(p.lookahead_time * state.speed, p.min_lookahead), p.max_lookahead)
-        target, _ = self.path.at(self.s + look)
+        if self._drift_end < self.s and self.s >= self._next_drift:
+            if self._in_turn(self.s) or self._in_turn(self.s + p.drift_m + look):
+                self._next_drift = self.s + p.swerve_margin  # wait for a straight stretch
+            else:
+                self._drift_end = self.s + p.drift_m
+                self._drift_offset = p.drift_offset * self.rng.uniform(0.5, 1.0)
+                self._next_drift = self._schedule(p.drift_every, self._drift_end)
+        drifting = self.s < self._drift_end
+        target, target_heading = self.path.at(self.s + look)
+        if drifting:  # the line drift_offset m left of the lane centre
+            target = target + self._drift_offset * np.array([-math.sin(target_heading), math.cos(target_heading)])
         dx, dy = target[0] - state.x, target[1] - state.y
         c, n = math.cos(state.yaw), math.sin(state.yaw)
         fwd, left = c * dx + n * dy, -n * dx + c * dy
@@ -512,11 +532,12 @@ class ExpertDriver:
             kappa = self._swerve_kappa if self._swerve_factor is None else pursuit * self._swerve_factor
             self._swerve_frames -= 1
             if self._swerve_frames == 0:
-                self._next_swerve = self._schedule_swerve(self.s)
+                self._next_swerve = self._schedule(p.swerve_every, self.s)
                 self._unwinding = True
         # speed: the profile a little ahead, to cover the actuation latency
         i = min(int(np.searchsorted(self.path.s, self.s + state.speed * 0.5)), len(self.path.s) - 1)
-        if (swerving or self._unwinding or self.s >= self._next_swerve - p.swerve_margin
+        if (swerving or self._unwinding or drifting or self.s >= self._next_swerve - p.swerve_margin
+                or self.s >= self._next_drift - p.swerve_margin
                 or abs(lateral) > p.junk_offset or abs(heading_err) > p.junk_heading or state.speed < 1.0):
             label = "junk"
         elif self._in_turn(self.s):

@@ -126,7 +126,8 @@ def _run(args: argparse.Namespace) -> int:
     s = simulate_drive(args.town, args.out, args.km, args.seed,
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_curvature=args.swerve_curvature,
-                                                  swerve_in_turns=args.swerve_in_turns),
+                                                  swerve_in_turns=args.swerve_in_turns, drift_every=args.drift_every,
+                                                  drift_offset=args.drift_offset),
                        gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns, seek_side=args.seek_side,
                        town_spec=TownSpec(diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
@@ -155,6 +156,12 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                         "swerve draws 0.4-1 of it): at 5 m/s, 0.2 turns the car by up to 27 deg")
     p.add_argument("--swerve-in-turns", action="store_true",
                    help="swerves also in turns: the turn steered too little or too tight for a moment, then recovered")
+    p.add_argument("--drift-every", type=float, default=DriverParams.drift_every, metavar="M",
+                   help="drift up to --drift-offset m left of the lane centre about every M metres, hold "
+                        "it for 20 m and steer back, for returns from a standing offset (the drift is "
+                        "labelled junk; default %(default)s: never)")
+    p.add_argument("--drift-offset", type=float, default=DriverParams.drift_offset, metavar="M",
+                   help="the largest offset of a drift, m (default %(default)s; each draws 0.5-1 of it)")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
                    help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.add_argument("--seek-turns", type=float, default=None, metavar="DEG",
