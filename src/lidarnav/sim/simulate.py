@@ -150,7 +150,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                         "how far the car strays from the lane centre and is steered back")
     p.add_argument("--swerve-every", type=float, default=DriverParams.swerve_every, metavar="M",
                    help="swerve off the lane centre about every M metres and recover, for recovery data "
-                        "(the swerves are labelled junk; default %(default)s: never)")
+                        "(the swerves, and the frames after one while the car still turns away from the "
+                        "path, are labelled junk; default %(default)s: never)")
     p.add_argument("--swerve-curvature", type=float, default=DriverParams.swerve_curvature, metavar="1/M",
                    help="the largest curvature a swerve holds for its second (default %(default)s; each "
                         "swerve draws 0.4-1 of it): at 5 m/s, 0.2 turns the car by up to 27 deg")
