@@ -331,6 +331,8 @@ def test_drifts_hold_an_offset_left_of_the_lane_and_return_with_the_return_label
         assert back > b and not junk[b:back].any()  # the whole way back is learnt from
     plain = _drive(path, seed=3, params=DriverParams(steer_noise_std=0.0))
     assert np.abs([c.lateral for c, _ in plain[20:]]).max() < 0.1
+    with pytest.raises(ValueError, match="drift"):
+        DriverParams(drift_every=40.0, drift_offset=-1.0)
 
 
 def test_swerves_in_turns_steer_late_or_tight_and_the_turn_is_still_made():

@@ -437,6 +437,8 @@ class DriverParams:
     def __post_init__(self) -> None:
         if not self.cruise_speed > 0:  # the speed profile would stop the car before it starts
             raise ValueError(f"the cruise speed must be positive, got {self.cruise_speed} m/s")
+        if self.drift_every > 0 and not (self.drift_offset > 0 and self.drift_m > 0):
+            raise ValueError(f"a drift needs a positive offset and length, got {self.drift_offset} m for {self.drift_m} m")
 
 
 @dataclass(frozen=True)
