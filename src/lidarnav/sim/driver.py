@@ -500,7 +500,7 @@ class ExpertDriver:
         keep = math.exp(-p.dt / p.steer_noise_tau)
         self.steer_noise = keep * self.steer_noise + p.steer_noise_std * math.sqrt(1 - keep * keep) * self.rng.normal()
         look = min(max(p.lookahead_time * state.speed, p.min_lookahead), p.max_lookahead)
-        if self._drift_end < self.s and self.s >= self._next_drift:
+        if self.s >= self._next_drift:  # scheduled past the last drift's end, so never inside one
             if self._in_turn(self.s) or self._in_turn(self.s + p.drift_m + look):
                 self._next_drift = self.s + p.swerve_margin  # wait for a straight stretch
             else:

@@ -159,8 +159,8 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                    help="swerves also in turns: the turn steered too little or too tight for a moment, then recovered")
     p.add_argument("--drift-every", type=float, default=DriverParams.drift_every, metavar="M",
                    help="drift up to --drift-offset m left of the lane centre about every M metres, hold "
-                        "it for 20 m and steer back, for returns from a standing offset (the drift is "
-                        "labelled junk; default %(default)s: never)")
+                        f"it for {DriverParams.drift_m:g} m and steer back, for returns from a standing offset "
+                        "(the drift is labelled junk; default %(default)s: never)")
     p.add_argument("--drift-offset", type=float, default=DriverParams.drift_offset, metavar="M",
                    help="the largest offset of a drift, m (default %(default)s; each draws 0.5-1 of it)")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
