@@ -333,6 +333,24 @@ def test_drifts_hold_an_offset_left_of_the_lane_and_return_with_the_return_label
     assert np.abs([c.lateral for c, _ in plain[20:]]).max() < 0.1
     with pytest.raises(ValueError, match="drift"):
         DriverParams(drift_every=40.0, drift_offset=-1.0)
+    with pytest.raises(ValueError, match="drift"):
+        DriverParams(drift_every=40.0, drift_right_offset=-1.0)
+
+
+def test_drifts_go_right_too_when_given_a_right_offset():
+    path = lane_path(_cross(), [1, 0, 2])  # 240 m due east
+    params = DriverParams(drift_every=20.0, drift_m=10.0, drift_offset=2.0, drift_right_offset=0.8,
+                          steer_noise_std=0.0)
+    log = _drive(path, seed=5, params=params)
+    lateral = np.array([c.lateral for c, _ in log])
+    junk = np.array([c.maneuver == "junk" for c, _ in log])
+    starts = np.flatnonzero(junk[1:] & ~junk[:-1]) + 1
+    stood = np.array([lateral[a + np.argmax(~junk[a:])] for a in starts[:-1]])  # where each return starts
+    assert len(stood) >= 3
+    right, left = stood[stood < 0], stood[stood > 0]
+    assert len(right) and len(left)
+    assert (right > -0.81).all() and (right < -0.3).all()  # 0.4-0.8 m drawn on the right
+    assert (left > 0.6).all()  # 1-2 m drawn, not all reached within the 10 m
 
 
 def test_swerves_in_turns_steer_late_or_tight_and_the_turn_is_still_made():

@@ -420,12 +420,14 @@ class DriverParams:
     swerve_margin: float = 12.0
     swerve_in_turns: bool = False
     # Drifts: every ~drift_every m (0: never), outside turns, the driver steers for a line up to
-    # drift_offset m left of the lane centre (towards the middle of the road; on the right the
-    # kerb is a metre away) and holds it for drift_m m, then steers back. The log then holds
-    # returns from a standing offset with the heading straight, which swerves, already turning
-    # back as they pass through it, do not. The drift and the swerve_margin m before it are junk.
+    # drift_offset m left of the lane centre (towards the middle of the road) and holds it for
+    # drift_m m, then steers back. The log then holds returns from a standing offset with the
+    # heading straight, which swerves, already turning back as they pass through it, do not.
+    # With drift_right_offset > 0, half the drifts go right instead, up to that much (the kerb is
+    # nearer on that side). The drift and the swerve_margin m before it are junk.
     drift_every: float = 0.0
     drift_offset: float = 2.0
+    drift_right_offset: float = 0.0
     drift_m: float = 20.0
     dt: float = 0.1
     turn_angle: float = math.radians(30.0)
@@ -437,8 +439,9 @@ class DriverParams:
     def __post_init__(self) -> None:
         if not self.cruise_speed > 0:  # the speed profile would stop the car before it starts
             raise ValueError(f"the cruise speed must be positive, got {self.cruise_speed} m/s")
-        if self.drift_every > 0 and not (self.drift_offset > 0 and self.drift_m > 0):
-            raise ValueError(f"a drift needs a positive offset and length, got {self.drift_offset} m for {self.drift_m} m")
+        if self.drift_every > 0 and not (self.drift_offset > 0 and self.drift_m > 0 and self.drift_right_offset >= 0):
+            raise ValueError(f"a drift needs a positive offset and length, got {self.drift_offset} m "
+                             f"(right {self.drift_right_offset} m) for {self.drift_m} m")
 
 
 @dataclass(frozen=True)
@@ -505,11 +508,12 @@ class ExpertDriver:
                 self._next_drift = self.s + p.swerve_margin  # wait for a straight stretch
             else:
                 self._drift_end = self.s + p.drift_m
-                self._drift_offset = p.drift_offset * self.rng.uniform(0.5, 1.0)
+                right = p.drift_right_offset > 0 and self.rng.random() < 0.5
+                self._drift_offset = (-p.drift_right_offset if right else p.drift_offset) * self.rng.uniform(0.5, 1.0)
                 self._next_drift = self._schedule(p.drift_every, self._drift_end)
         drifting = self.s < self._drift_end
         target, target_heading = self.path.at(self.s + look)
-        if drifting:  # the line drift_offset m left of the lane centre
+        if drifting:  # the line _drift_offset m left of the lane centre (negative: right)
             target = target + self._drift_offset * np.array([-math.sin(target_heading), math.cos(target_heading)])
         dx, dy = target[0] - state.x, target[1] - state.y
         c, n = math.cos(state.yaw), math.sin(state.yaw)

@@ -127,7 +127,8 @@ def _run(args: argparse.Namespace) -> int:
                        driver_params=DriverParams(cruise_speed=args.cruise_speed, steer_noise_std=args.steer_noise,
                                                   swerve_every=args.swerve_every, swerve_curvature=args.swerve_curvature,
                                                   swerve_in_turns=args.swerve_in_turns, drift_every=args.drift_every,
-                                                  drift_offset=args.drift_offset),
+                                                  drift_offset=args.drift_offset,
+                                                  drift_right_offset=args.drift_right_offset),
                        gps_sigma=args.gps_sigma, seek_turn_deg=args.seek_turns, seek_side=args.seek_side,
                        town_spec=TownSpec(diagonal_prob=args.diagonals))
     share = ", ".join(f"{k} {v}" for k, v in sorted(s.maneuvers.items()))
@@ -163,6 +164,9 @@ def add_simulate(sub: argparse._SubParsersAction) -> None:
                         "(the drift is labelled junk; default %(default)s: never)")
     p.add_argument("--drift-offset", type=float, default=DriverParams.drift_offset, metavar="M",
                    help="the largest offset of a drift, m (default %(default)s; each draws 0.5-1 of it)")
+    p.add_argument("--drift-right-offset", type=float, default=DriverParams.drift_right_offset, metavar="M",
+                   help="send half the drifts right of the lane centre instead, up to M m (default "
+                        "%(default)s: all go left; the kerb is nearer on the right)")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
                    help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.add_argument("--seek-turns", type=float, default=None, metavar="DEG",
