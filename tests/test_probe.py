@@ -70,3 +70,11 @@ def test_probe_of_a_navigation_policy_needs_the_route(wall_world):
     runtime.uses_map = True
     with pytest.raises(ValueError, match="route"):
         probe(runtime, world, lidar, [(0.0, 0.0, 0.0)])
+
+
+def test_probe_at_one_yaw_reads_the_offsets_and_gives_no_heading_slope(wall_world):
+    world, lidar = wall_world
+    result = probe(_runtime(0.02, 0.0), world, lidar, [(0.0, 0.0, 0.0)], yaws=[0.0])
+    assert result.centring_gain == pytest.approx(-0.02, rel=0.02)
+    assert math.isnan(result.heading_gain)
+    assert result.to_json()["heading_gain"] is None  # valid JSON, not NaN

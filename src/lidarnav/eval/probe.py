@@ -50,6 +50,9 @@ class ProbeResult:
 
     @staticmethod
     def _slope(u: np.ndarray, x0: np.ndarray) -> float:
+        """The least-squares slope of x_0 over u; NaN for fewer than two distinct u (no slope to fit)."""
+        if len(np.unique(u)) < 2:
+            return math.nan
         return float(np.polyfit(np.tile(u, len(x0)), x0.ravel(), 1)[0])
 
     @property
@@ -68,10 +71,12 @@ class ProbeResult:
         return self._slope(self.yaws, self.x0_yaw)
 
     def to_json(self) -> dict:
+        gains = {"centring_gain": self.centring_gain, "heading_gain": self.heading_gain,
+                 "shifted_centring_gain": self.shifted_centring_gain}
         return {"offsets_m": self.offsets.tolist(), "yaws_rad": self.yaws.tolist(),
                 "x0_offset": self.x0_offset.tolist(), "x0_yaw": self.x0_yaw.tolist(),
-                "x0_shifted": self.x0_shifted.tolist(), "centring_gain": self.centring_gain,
-                "heading_gain": self.heading_gain, "shifted_centring_gain": self.shifted_centring_gain}
+                "x0_shifted": self.x0_shifted.tolist(),
+                **{k: None if math.isnan(v) else v for k, v in gains.items()}}  # null: no slope to fit
 
 
 def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, float]],
