@@ -161,6 +161,7 @@ def test_runtime_drives_through_blackouts_and_the_report_is_written(town, path, 
     loop = LoopConfig(faults=FaultConfig(kinds=("blackout",), every_m=10.0, frames=3))
     ep = run_episode(town, path, PolicyController(runtime, "stand-in"), seed=1, config=loop, distance_m=30.0)
     assert np.isfinite(ep.curvature).all() and np.isfinite(ep.variance).all()
+    assert ((ep.fusion_age >= 0) & (ep.fusion_age <= 4.0)).all() and ep.fusion_age.max() > 0  # within K - 1 bins
     assert sum(f == "blackout" for f in ep.fault) >= 6
     sc = Scenario("lane", "lane-test", "tiny", 1, loop, distance_m=30.0)
     data = {"results": [episode_record(sc, ep, "evidential")],

@@ -141,5 +141,19 @@ def test_ahead_fuses_the_predictions_for_the_place_further_on():
     assert fused("uniform", 1.0).control == pytest.approx(0.2) and fused("uniform", 1.0).n == 2
     assert fused("evidential", 1.0).control == pytest.approx((0.1 * 1.0 + 0.3 * 0.25) / 1.25)
     assert fused("none", 2.0).control == 9.0 and fused("none", 2.0).n == 1  # x_2(1) alone
+    # X(2) holds this frame's x_1 (made here) and x_2(0) (made a metre back)
+    assert fused("none", 1.0).age_m == 0.0 and fused("uniform", 1.0).age_m == pytest.approx(0.5)
+    assert fused("evidential", 1.0).age_m == pytest.approx(0.25 / 1.25)
     with pytest.raises(ValueError, match="ahead"):
         fused("none", 2.5)  # beyond the last lookahead
+
+
+def test_age_is_the_weighted_distance_back_the_fused_predictions_were_made():
+    ev = _drive(EvidentialFusion(K, mode="evidential"), _outlier_frames())
+    lam = np.array([1e-6, 100.0, 100.0])  # x_0(2) made here, x_1(1) 1 m back, x_2(0) 2 m back
+    assert ev.age_m == pytest.approx((lam @ [0.0, 1.0, 2.0]) / lam.sum(), rel=1e-9)
+    assert _drive(EvidentialFusion(K, mode="uniform"), _outlier_frames()).age_m == pytest.approx(1.0)
+    assert _drive(EvidentialFusion(K, mode="none"), _outlier_frames()).age_m == 0.0
+    spaced = EvidentialFusion(K, spacing=2.0, mode="uniform")
+    out = _drive(spaced, [(0.0, [0.0] * K, [1.0] * K), (2.0, [0.0] * K, [1.0] * K)])
+    assert out.age_m == pytest.approx(1.0)  # members made 0 and 2 m back

@@ -52,6 +52,8 @@ def test_fused_control_is_the_inverse_variance_mean_over_distance_bins():
         lam = [1 / history[i - k][1][k] for k in range(K) if i - k >= 0]
         assert info.n == min(i + 1, K)
         assert u == pytest.approx(np.dot(lam, xs) / np.sum(lam), rel=1e-9)
+        ages = [k for k in range(K) if i - k >= 0]  # metres back, one bin a frame
+        assert info.fusion_age_m == pytest.approx(np.dot(lam, ages) / np.sum(lam), rel=1e-9)
         assert info.latency_s > 0
 
 

@@ -44,12 +44,14 @@ class Fused:
 
     control: curvature (1/m); variance: that of the fused estimate under the chosen mode
     (1 / sum(lambda) for evidential, mean Var / n for uniform, Var of x_0 for none; NaN without
-    variances); n: how many predictions were fused.
+    variances); n: how many predictions were fused; age_m: how far back (m) the fused predictions
+    were made, their weighted mean distance (0 for none): how much the fusion lags the car.
     """
 
     control: float
     variance: float
     n: int
+    age_m: float = 0.0
 
 
 class EvidentialFusion:
@@ -120,26 +122,29 @@ class EvidentialFusion:
         for old in [k for k in self._store if k <= b - self.lookaheads]:
             del self._store[old]
         # bins beyond b hold nothing yet, so X(b + a) starts at x_a(b)
-        return self._fuse(self.bin_of(d + ahead))
+        return self._fuse(self.bin_of(d + ahead), b)
 
-    def candidates(self, b: int) -> tuple[np.ndarray, np.ndarray]:
-        """X(b) and the variances of its members, ordered by lookahead k."""
-        xs, vs = [], []
+    def candidates(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """X(b), the variances of its members and their lookaheads k, ordered by k."""
+        xs, vs, ks = [], [], []
         for k in range(self.lookaheads):
             entry = self._store.get(b - k)
             if entry is not None:
                 xs.append(entry[0][k])
                 vs.append(entry[1][k])
-        return np.array(xs), np.array(vs)
+                ks.append(k)
+        return np.array(xs), np.array(vs), np.array(ks)
 
-    def _fuse(self, b: int) -> Fused:
-        xs, vs = self.candidates(b)
+    def _fuse(self, b: int, now: int) -> Fused:
+        """Fuse X(b) at the current bin `now` (b > now when commanding ahead)."""
+        xs, vs, ks = self.candidates(b)
+        ages = (now - (b - ks)) * self.spacing  # the member for lookahead k was predicted in bin b - k
         if self.mode == "none":
-            return Fused(float(xs[0]), float(vs[0]), 1)
+            return Fused(float(xs[0]), float(vs[0]), 1, float(ages[0]))
         if self.mode == "uniform":
-            return Fused(float(xs.mean()), float(vs.mean() / len(xs)), len(xs))
+            return Fused(float(xs.mean()), float(vs.mean() / len(xs)), len(xs), float(ages.mean()))
         lam = 1.0 / np.maximum(vs, self.min_variance)  # an infinite variance gives lambda = 0
         total = lam.sum()
         if not total > 0:  # every member infinitely unsure: no preference among them
-            return Fused(float(xs.mean()), math.inf, len(xs))
-        return Fused(float((lam * xs).sum() / total), float(1.0 / total), len(xs))
+            return Fused(float(xs.mean()), math.inf, len(xs), float(ages.mean()))
+        return Fused(float((lam * xs).sum() / total), float(1.0 / total), len(xs), float((lam * ages).sum() / total))

@@ -60,7 +60,8 @@ class StepInfo:
     """What one step saw and did, for reports.
 
     prediction [K] and variance [K] (NaN for a deterministic head) are the policy's raw outputs;
-    control / fused_variance / n come from the fusion; latency_s is the whole step's wall time;
+    control / fused_variance / n / fusion_age_m come from the fusion (`Fused`: age_m, how far back
+    the fused predictions were made); latency_s is the whole step's wall time;
     repeated: the scan was the previous one again (see Runtime's skip_repeated).
     """
 
@@ -75,6 +76,7 @@ class StepInfo:
     progress: float | None
     latency_s: float
     repeated: bool = False
+    fusion_age_m: float = 0.0
 
 
 @dataclass
@@ -231,5 +233,5 @@ class Runtime:
         fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead)
         variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
-                             fused.variance, fused.n, progress, time.perf_counter() - start, repeated)
+                             fused.variance, fused.n, progress, time.perf_counter() - start, repeated, fused.age_m)
         return fused.control

@@ -168,7 +168,8 @@ class Episode:
 
     Arrays [F]: t, x, y (rear axle, m), s (route position, m), offset (m, left +), heading_error
     (rad), distance (travelled, m), curvature (command, 1/m), prediction (x_0 of the policy; NaN
-    for the reference), variance (of x_0; NaN without one), latency (controller's s), fault
+    for the reference), variance (of x_0; NaN without one), fusion_age (m: how far back the fused
+    predictions were made, `Fused.age_m`; NaN for the reference), latency (controller's s), fault
     (failure kind or ""). interventions: (t, s, x, y) each. wall_s: wall time of the loop.
     """
 
@@ -183,6 +184,7 @@ class Episode:
     curvature: np.ndarray
     prediction: np.ndarray
     variance: np.ndarray
+    fusion_age: np.ndarray
     latency: np.ndarray
     fault: list[str]
     interventions: list[tuple[float, float, float, float]]
@@ -227,7 +229,8 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                 path.length - config.speed.max_lookahead)
     t_end = math.inf if duration_s is None else duration_s
     rows: dict[str, list] = {k: [] for k in ("t", "x", "y", "s", "offset", "heading_error", "distance",
-                                             "curvature", "prediction", "variance", "latency", "fault")}
+                                             "curvature", "prediction", "variance", "fusion_age", "latency",
+                                             "fault")}
     interventions: list[tuple[float, float, float, float]] = []
     progress = start_s
     wall = time.perf_counter()
@@ -265,6 +268,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                            ("distance", state.distance), ("curvature", kappa),
                            ("prediction", info.prediction[0] if info else math.nan),
                            ("variance", info.variance[0] if info else math.nan),
+                           ("fusion_age", info.fusion_age_m if info else math.nan),
                            ("latency", info.latency_s if info else latency), ("fault", fault or "")):
             rows[key].append(value)
         car.step(kappa, speed)

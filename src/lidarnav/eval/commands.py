@@ -51,8 +51,8 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
         "metrics": episode_metrics(ep), "wall_s": ep.wall_s,
         "interventions": [list(map(float, iv)) for iv in ep.interventions],
         "trace": {k: np.round(getattr(ep, k), 6).tolist()
-                  for k in ("t", "x", "y", "s", "distance", "curvature", "prediction", "variance", "offset",
-                           "heading_error")}
+                  for k in ("t", "x", "y", "s", "distance", "curvature", "prediction", "variance", "fusion_age",
+                           "offset", "heading_error")}
         | {"fault": [bool(f) for f in ep.fault]},
     }
     if sc.suite == "recovery":
