@@ -157,3 +157,28 @@ def test_age_is_the_weighted_distance_back_the_fused_predictions_were_made():
     spaced = EvidentialFusion(K, spacing=2.0, mode="uniform")
     out = _drive(spaced, [(0.0, [0.0] * K, [1.0] * K), (2.0, [0.0] * K, [1.0] * K)])
     assert out.age_m == pytest.approx(1.0)  # members made 0 and 2 m back
+
+
+def test_window_fuses_only_what_was_predicted_within_it():
+    # 5 m/s at 10 Hz: two frames a bin; every frame predicts k for lookahead k
+    frames = [(0.5 * i, 0.1 * i) for i in range(21)]  # (d, t); the last two share a bin
+
+    def last(window, mode="uniform", repeat_last=False):
+        fusion = EvidentialFusion(K + 3, mode=mode, window_s=window)
+        for i, (d, t) in enumerate(frames):
+            out = fusion.update(d, np.arange(K + 3.0), _nig_with_var(np.ones(K + 3)), t=t,
+                                evidence=not (repeat_last and i == len(frames) - 1))
+        return out
+
+    full = last(None)
+    assert full.n == K + 3 and full.control == pytest.approx(np.mean(np.arange(K + 3)))
+    # the bins 0, 1, 2 m back hold the frames of 0, 0.2, 0.4 s back (the latest in each bin)
+    short = last(0.45)
+    assert short.n == 3 and short.control == pytest.approx(1.0) and short.age_m == pytest.approx(1.0)
+    assert last(0.45, "evidential").control == pytest.approx(1.0)
+    # a window shorter than a frame keeps the current bin's member, even one from a repeated scan's bin
+    assert last(0.01).n == 1 and last(0.01, repeat_last=True).n == 1
+    with pytest.raises(ValueError, match="time"):
+        EvidentialFusion(K, window_s=1.0).update(0.0, np.zeros(K), _nig_with_var(np.ones(K)))
+    with pytest.raises(ValueError, match="window"):
+        EvidentialFusion(K, window_s=0.0)

@@ -214,3 +214,17 @@ def test_map_is_placed_by_the_localiser_which_a_reset_keeps(tmp_path):
     rt.reset()  # the safety driver moved the car: the position restarts, the filter (and its GPS error) stays
     assert rt._localiser is localiser and localiser.position is None
     assert Runtime(policy, prepare=PREP, localise=False)._localiser is None
+
+
+def test_fusion_window_keeps_only_the_recent_predictions():
+    rng = np.random.default_rng(3)
+    full = Runtime(StandIn(), fusion="uniform", prepare=PREP)
+    short = Runtime(StandIn(), fusion="uniform", prepare=PREP, fusion_window_s=0.15)
+    preds = []
+    for i in range(6):  # 10 m/s at 10 Hz: one bin a frame
+        scan = _scan(rng)
+        full.step(scan, Odometry(0.1 * i, 10.0, 0.0))
+        u = short.step(scan, Odometry(0.1 * i, 10.0, 0.0))
+        preds.append(short.last.prediction)
+    assert full.last.n == K and short.last.n == 2  # this frame's x_0 and the last frame's x_1
+    assert u == pytest.approx((preds[-1][0] + preds[-2][1]) / 2)

@@ -17,6 +17,11 @@ With `ahead` > 0 (not the paper's) the control returned is that for the place `a
 X(b + a) = {x_a(b), x_{a+1}(b - 1), ...} with a = `ahead` in bins: a steering actuator with a
 delay drives a command that much later, and the labels are the curvature the car drove.
 
+With `window_s` (not the paper's) only the predictions made within the last window_s seconds are
+fused. The buffer spans K spacings of road, and the fused command leans on predictions made about
+half of that back (`Fused.age_m`); at low speed that is longer in time than the failures the
+fusion bridges, and the command lags the car by as much (at 5 m/s, K = 10 at 1 m: about 1 s).
+
 Var is the NIG's epistemic variance beta / (nu (alpha - 1)) (the paper's choice) or the
 Student-t predictive variance (option `variance`). Bins the car skips (more than one bin per
 frame) simply contribute nothing; after a reset (or at start-up) X(b) holds only what was
@@ -58,9 +63,12 @@ class EvidentialFusion:
     """The buffer of past predictions keyed by distance bin, and the fusion over it."""
 
     def __init__(self, lookaheads: int, spacing: float = 1.0, mode: FusionMode = "evidential",
-                 variance: VarianceKind = "epistemic", min_variance: float = 1e-12) -> None:
+                 variance: VarianceKind = "epistemic", min_variance: float = 1e-12,
+                 window_s: float | None = None) -> None:
         if lookaheads < 1 or not spacing > 0:
             raise ValueError(f"need lookaheads >= 1 and spacing > 0, got {lookaheads}, {spacing}")
+        if window_s is not None and not window_s > 0:
+            raise ValueError(f"the fusion window must be positive seconds or None, got {window_s}")
         if mode not in ("none", "uniform", "evidential"):
             raise ValueError(f"unknown fusion mode {mode!r}")
         if variance not in _VARIANCES:
@@ -70,11 +78,12 @@ class EvidentialFusion:
         self.mode = mode
         self.variance = variance
         self.min_variance = min_variance  # keeps lambda finite for a (numerically) certain head
+        self.window_s = window_s
         self.reset()
 
     def reset(self) -> None:
         """Forget all predictions (start-up, or after the safety driver took over)."""
-        self._store: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._store: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}  # bin: (x, var, time)
         self._last_bin: int | None = None
 
     def bin_of(self, d: float) -> int:
@@ -82,9 +91,10 @@ class EvidentialFusion:
         return math.floor(d / self.spacing + 0.5)
 
     def update(self, d: float, x: np.ndarray, nig: tuple[np.ndarray, ...] | None = None,
-               evidence: bool = True, ahead: float = 0.0) -> Fused:
+               evidence: bool = True, ahead: float = 0.0, t: float | None = None) -> Fused:
         """Store this frame's predictions at distance d and return the fused control for the place
-        `ahead` metres on (0: for d itself; at most the last lookahead).
+        `ahead` metres on (0: for d itself; at most the last lookahead). t: the frame's time (s),
+        needed with a window.
 
         x: the K controls; nig: (gamma, nu, alpha, beta), each of K values, or None for a
         deterministic policy (then only "none" and "uniform" apply). evidence=False marks a
@@ -97,6 +107,8 @@ class EvidentialFusion:
             raise ValueError(f"expected {self.lookaheads} controls, got shape {x.shape}")
         if not np.isfinite(x).all() or not math.isfinite(d):
             raise ValueError("non-finite control or distance")
+        if self.window_s is not None and (t is None or not math.isfinite(t)):
+            raise ValueError(f"a fusion window needs each frame's time t, got {t}")
         if not 0.0 <= ahead <= (self.lookaheads - 1) * self.spacing:
             raise ValueError(f"ahead must be within the lookaheads, 0 to {(self.lookaheads - 1) * self.spacing} m, got {ahead}")
         if nig is None:
@@ -118,26 +130,27 @@ class EvidentialFusion:
             raise ValueError(f"travelled distance went back (bin {b} after {self._last_bin})")
         self._last_bin = b
         if evidence or b not in self._store:
-            self._store[b] = (x, var)  # the latest frame in a bin stands for it
+            self._store[b] = (x, var, math.nan if t is None else t)  # the latest frame in a bin stands for it
         for old in [k for k in self._store if k <= b - self.lookaheads]:
             del self._store[old]
         # bins beyond b hold nothing yet, so X(b + a) starts at x_a(b)
-        return self._fuse(self.bin_of(d + ahead), b)
+        return self._fuse(self.bin_of(d + ahead), b, t)
 
-    def candidates(self, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """X(b), the variances of its members and their lookaheads k, ordered by k."""
+    def candidates(self, b: int, t: float | None = None, now: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """X(b), the variances of its members and their lookaheads k, ordered by k; with a window,
+        only the members predicted within window_s of time t, and always that of the current bin `now`."""
         xs, vs, ks = [], [], []
         for k in range(self.lookaheads):
             entry = self._store.get(b - k)
-            if entry is not None:
+            if entry is not None and (self.window_s is None or b - k == now or t - entry[2] <= self.window_s + 1e-9):
                 xs.append(entry[0][k])
                 vs.append(entry[1][k])
                 ks.append(k)
         return np.array(xs), np.array(vs), np.array(ks)
 
-    def _fuse(self, b: int, now: int) -> Fused:
-        """Fuse X(b) at the current bin `now` (b > now when commanding ahead)."""
-        xs, vs, ks = self.candidates(b)
+    def _fuse(self, b: int, now: int, t: float | None) -> Fused:
+        """Fuse X(b) at the current bin `now` (b > now when commanding ahead) and time t."""
+        xs, vs, ks = self.candidates(b, t, now)
         ages = (now - (b - ks)) * self.spacing  # the member for lookahead k was predicted in bin b - k
         if self.mode == "none":
             return Fused(float(xs[0]), float(vs[0]), 1, float(ages[0]))

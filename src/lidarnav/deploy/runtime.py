@@ -128,13 +128,14 @@ class Runtime:
     speed: the curvature labels are what the car drove, and the steering's latency and rate limit
     drive a command that much later (fusion.EvidentialFusion, `ahead`; capped at the last lookahead).
     localise: draw the map at the LiDAR-localised position (True) or the GPS fix (False); default
-    the cache's setting, as the policy was trained.
+    the cache's setting, as the policy was trained. fusion_window_s (not the paper's): fuse only
+    the predictions of the last that many seconds (fusion.EvidentialFusion's window_s; None: all K).
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
                  odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False,
-                 lead_s: float = 0.0, localise: bool | None = None) -> None:
+                 lead_s: float = 0.0, localise: bool | None = None, fusion_window_s: float | None = None) -> None:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
@@ -154,7 +155,7 @@ class Runtime:
         if (k, spacing) != (prepare.labels.k, prepare.labels.spacing):
             raise ValueError(f"the policy predicts {k} lookaheads {spacing} m apart but the samples "
                              f"were prepared for {prepare.labels.k} at {prepare.labels.spacing} m")
-        self.fusion = EvidentialFusion(k, spacing, fusion, variance)
+        self.fusion = EvidentialFusion(k, spacing, fusion, variance, window_s=fusion_window_s)
         self._variance = epistemic_var if variance == "epistemic" else predictive_var
         self.odometry = odometry if odometry is not None else OdometryEKF()
         self.last: StepInfo | None = None
@@ -230,7 +231,7 @@ class Runtime:
             raise RuntimeError(f"the policy returned a non-finite control {x}")
         est = self.odometry.step(odometry.t, odometry.speed, odometry.yaw_rate)
         ahead = min(self.lead_s * max(odometry.speed, 0.0), (self.fusion.lookaheads - 1) * self.fusion.spacing)
-        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead)
+        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead, t=odometry.t)
         variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
                              fused.variance, fused.n, progress, time.perf_counter() - start, repeated, fused.age_m)

@@ -91,6 +91,7 @@ class Job:
     show_route: bool = True
     skip_repeated: bool = False  # Runtime's skip_repeated
     lead_s: float = 0.0  # Runtime's lead_s
+    fusion_window_s: float | None = None  # Runtime's fusion_window_s
     timing_sigma: float = 0.0  # the expert's (ExpertReference)
     localise: bool | None = None  # Runtime's localise (None: as the checkpoint was trained)
 
@@ -106,16 +107,18 @@ class Job:
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
                 f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
                 + (f" | lead {self.lead_s:g} s" if self.lead_s else "")
+                + (f" | window {self.fusion_window_s:g} s" if self.fusion_window_s is not None else "")
                 + ("" if self.localise is None else f" | localise={self.localise}"))
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
                expert: bool, without_route: bool = False, skip_repeated: bool = False,
-               lead_s: float = 0.0, expert_timing: float = 0.0, localise: bool | None = None) -> list[Job]:
+               lead_s: float = 0.0, expert_timing: float = 0.0, localise: bool | None = None,
+               fusion_window_s: float | None = None) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map;
-    skip_repeated, lead_s, localise: the policies' runtimes' settings (Runtime); expert_timing: the
+    skip_repeated, lead_s, localise, fusion_window_s: the policies' runtimes' settings (Runtime); expert_timing: the
     expert's timing error (ExpertReference's timing_sigma).
     """
     controllers = []
@@ -126,7 +129,8 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
             controllers += [dict(checkpoint=str(ckpt), fusion=fusion, show_route=show, skip_repeated=skip_repeated,
-                                 lead_s=lead_s, localise=localise) for show in routes]
+                                 lead_s=lead_s, localise=localise, fusion_window_s=fusion_window_s)
+                            for show in routes]
     if expert:
         controllers.append(dict(checkpoint=None, timing_sigma=expert_timing))
     if not controllers:
@@ -150,9 +154,10 @@ class _Driver:
         policy, prepare = self.policies[job.checkpoint]
         label = (f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
                  f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}"
+                 f"{'' if job.fusion_window_s is None else f' (window {job.fusion_window_s:g} s)'}"
                  f"{'' if job.localise is None else (' (map by LiDAR)' if job.localise else ' (map by GPS)')}")
         runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated,
-                          lead_s=job.lead_s, localise=job.localise)
+                          lead_s=job.lead_s, localise=job.localise, fusion_window_s=job.fusion_window_s)
         return PolicyController(runtime, label)
 
     def run(self, job: Job) -> list[dict]:
@@ -259,7 +264,7 @@ def _drive(args: argparse.Namespace) -> int:
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
     jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert or args.expert_timing_error > 0,
                       args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error,
-                      {"trained": None, "gps": False, "lidar": True}[args.map_position])
+                      {"trained": None, "gps": False, "lidar": True}[args.map_position], args.fusion_window)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -321,6 +326,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lead-s", type=float, default=0.0, metavar="S",
                    help="command the control predicted for where the car will be S seconds on, the steering's "
                         "delay (not the paper's; default %(default)s)")
+    p.add_argument("--fusion-window", type=float, default=None, metavar="S",
+                   help="fuse only the predictions made in the last S seconds (not the paper's; default: all K "
+                        "lookaheads, whose span in time grows as the car slows)")
     p.add_argument("--map-position", choices=("trained", "gps", "lidar"), default="trained",
                    help="draw the route map at the GPS fix or the LiDAR-localised position (default: as the "
                         "checkpoint's cache drew it)")
