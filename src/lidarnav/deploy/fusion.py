@@ -136,16 +136,20 @@ class EvidentialFusion:
         # bins beyond b hold nothing yet, so X(b + a) starts at x_a(b)
         return self._fuse(self.bin_of(d + ahead), b, t)
 
-    def candidates(self, b: int, t: float | None = None, now: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def candidates(self, b: int, t: float | None = None,
+                   now: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """X(b), the variances of its members and their lookaheads k, ordered by k; with a window,
         only the members predicted within window_s of time t, and always that of the current bin `now`."""
         xs, vs, ks = [], [], []
         for k in range(self.lookaheads):
             entry = self._store.get(b - k)
-            if entry is not None and (self.window_s is None or b - k == now or t - entry[2] <= self.window_s + 1e-9):
-                xs.append(entry[0][k])
-                vs.append(entry[1][k])
-                ks.append(k)
+            if entry is None:
+                continue
+            if self.window_s is not None and b - k != now and t - entry[2] > self.window_s + 1e-9:
+                continue  # predicted before the window
+            xs.append(entry[0][k])
+            vs.append(entry[1][k])
+            ks.append(k)
         return np.array(xs), np.array(vs), np.array(ks)
 
     def _fuse(self, b: int, now: int, t: float | None) -> Fused:
