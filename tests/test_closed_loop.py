@@ -278,6 +278,8 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     assert commands.drive_jobs(longer, [], [], expert=True)[0].key(THIN) != jobs[0].key(THIN)  # not reused
     late = commands.drive_jobs(scenarios, [], [], expert=True, expert_timing=2.0)[0]
     assert late.key(THIN) != jobs[0].key(THIN) and "2 m along" in commands._Driver(tmp_path, THIN).controller(late).label
+    with pytest.raises(ValueError, match="window"):
+        commands.drive_jobs(scenarios, [], [], expert=True, fusion_window_s=0.0)
 
 
 class GpsRecorder(Constant):

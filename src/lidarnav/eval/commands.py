@@ -121,6 +121,8 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
     skip_repeated, lead_s, localise, fusion_window_s: the policies' runtimes' settings (Runtime); expert_timing: the
     expert's timing error (ExpertReference's timing_sigma).
     """
+    if fusion_window_s is not None and not fusion_window_s > 0:  # refused before any worker starts
+        raise ValueError(f"the fusion window must be positive seconds, got {fusion_window_s}")
     controllers = []
     for ckpt in checkpoints:
         policy, _ = load_policy(ckpt)
