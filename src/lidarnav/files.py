@@ -1,8 +1,10 @@
-"""Atomic file writes: a killed run leaves the old file or the new one, never half of either."""
+"""Atomic file writes: a killed run leaves the old file or the new one, never half of either.
+And strict JSON: NaN and inf written as null."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -32,6 +34,17 @@ def save_figure(fig, path: str | os.PathLike, dpi: int = 110) -> Path:
         plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+def json_safe(obj):
+    """NaN and inf as null, through dicts and lists: strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def write_json(path: str | os.PathLike, obj, indent: int | None = 1) -> Path:

@@ -30,7 +30,7 @@ from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController
 from lidarnav.eval.report import lane_table, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
 from lidarnav.data.osm import read_osm
-from lidarnav.files import write_json
+from lidarnav.files import json_safe, write_json
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
 from lidarnav.sim.sensors import GPS_SIGMA_M
@@ -67,17 +67,6 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
         rec["junctions"] = [{"node": int(node), "maneuver": metrics.maneuver_of(turn), "success": bool(k)}
                             for (_, turn, node), k in zip(ep.junctions, ok)]
     return rec
-
-
-def _json_safe(obj):
-    """NaN and inf as null: strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 @dataclass(frozen=True)
@@ -220,7 +209,7 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
                 towns[sc.town] = [np.round(r.xy, 2).tolist() for r in read_osm(sc.write_town(folder)).roads]
 
         def finish(key: str, records: list[dict]) -> None:
-            done[key] = records = _json_safe(records)  # as a resumed run reads them back
+            done[key] = records = json_safe(records)  # as a resumed run reads them back
             if journal is not None:
                 with open(journal, "a") as f:
                     f.write(json.dumps({"key": key, "records": records}) + "\n")
@@ -270,7 +259,7 @@ def _drive(args: argparse.Namespace) -> int:
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
-        write_json(Path(args.json), _json_safe(data), indent=None)
+        write_json(Path(args.json), json_safe(data), indent=None)
         journal.unlink(missing_ok=True)
     if args.report:
         print(f"report: {write_report(data, args.report)}")
@@ -306,7 +295,7 @@ def _demo(args: argparse.Namespace) -> int:
                            f"{DEMO_FAILURES.frames} frames every {DEMO_FAILURES.every_m:g} m.")
     print(lane_table(data["results"]))
     print(throughput_line(data))
-    write_json(Path(args.out) / "results.json", _json_safe(data), indent=None)
+    write_json(Path(args.out) / "results.json", json_safe(data), indent=None)
     print(f"report: {write_report(data, args.out)}")
     return 0
 

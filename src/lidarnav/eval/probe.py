@@ -30,7 +30,7 @@ import numpy as np
 from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
 from lidarnav.eval.closed_loop import Town
 from lidarnav.eval.scenarios import Scenario, lane_stable_path, straightest_start
-from lidarnav.files import write_json
+from lidarnav.files import json_safe, write_json
 from lidarnav.sim.lidar import LidarConfig
 
 DEFAULT_OFFSETS = (-1.0, -0.5, 0.0, 0.5, 1.0)
@@ -71,12 +71,11 @@ class ProbeResult:
         return self._slope(self.yaws, self.x0_yaw)
 
     def to_json(self) -> dict:
-        gains = {"centring_gain": self.centring_gain, "heading_gain": self.heading_gain,
-                 "shifted_centring_gain": self.shifted_centring_gain}
-        return {"offsets_m": self.offsets.tolist(), "yaws_rad": self.yaws.tolist(),
-                "x0_offset": self.x0_offset.tolist(), "x0_yaw": self.x0_yaw.tolist(),
-                "x0_shifted": self.x0_shifted.tolist(),
-                **{k: None if math.isnan(v) else v for k, v in gains.items()}}  # null: no slope to fit
+        """As strict JSON: a gain with no slope to fit is null."""
+        return json_safe({"offsets_m": self.offsets.tolist(), "yaws_rad": self.yaws.tolist(),
+                          "x0_offset": self.x0_offset.tolist(), "x0_yaw": self.x0_yaw.tolist(),
+                          "x0_shifted": self.x0_shifted.tolist(), "centring_gain": self.centring_gain,
+                          "heading_gain": self.heading_gain, "shifted_centring_gain": self.shifted_centring_gain})
 
 
 def probe(runtime: Runtime, world, lidar, spots: Sequence[tuple[float, float, float]],
