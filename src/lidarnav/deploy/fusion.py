@@ -43,6 +43,12 @@ VarianceKind = Literal["epistemic", "predictive"]
 _VARIANCES = {"epistemic": epistemic_var, "predictive": predictive_var}
 
 
+def check_window(window_s: float | None) -> None:
+    """Refuse a fusion window that is not positive seconds (None: no window)."""
+    if window_s is not None and not window_s > 0:
+        raise ValueError(f"the fusion window must be positive seconds or None, got {window_s}")
+
+
 @dataclass(frozen=True)
 class Fused:
     """The fused control for the current place.
@@ -67,8 +73,7 @@ class EvidentialFusion:
                  window_s: float | None = None) -> None:
         if lookaheads < 1 or not spacing > 0:
             raise ValueError(f"need lookaheads >= 1 and spacing > 0, got {lookaheads}, {spacing}")
-        if window_s is not None and not window_s > 0:
-            raise ValueError(f"the fusion window must be positive seconds or None, got {window_s}")
+        check_window(window_s)
         if mode not in ("none", "uniform", "evidential"):
             raise ValueError(f"unknown fusion mode {mode!r}")
         if variance not in _VARIANCES:

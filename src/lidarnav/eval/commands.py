@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from lidarnav.deploy.fusion import check_window
 from lidarnav.deploy.runtime import Runtime, load_policy
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController, Town, episode_metrics, run_episode
@@ -110,8 +111,7 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
     skip_repeated, lead_s, localise, fusion_window_s: the policies' runtimes' settings (Runtime); expert_timing: the
     expert's timing error (ExpertReference's timing_sigma).
     """
-    if fusion_window_s is not None and not fusion_window_s > 0:  # refused before any worker starts
-        raise ValueError(f"the fusion window must be positive seconds, got {fusion_window_s}")
+    check_window(fusion_window_s)  # refused before any worker starts
     controllers = []
     for ckpt in checkpoints:
         policy, _ = load_policy(ckpt)
