@@ -12,10 +12,10 @@ def _nig_with_var(var):
     return np.zeros_like(var), np.ones_like(var), np.full_like(var, 2.0), var
 
 
-def _drive(fusion, frames):
+def _drive(fusion, frames, ahead=0.0):
     out = None
     for d, x, var in frames:
-        out = fusion.update(d, np.asarray(x, float), None if var is None else _nig_with_var(var))
+        out = fusion.update(d, np.asarray(x, float), None if var is None else _nig_with_var(var), ahead=ahead)
     return out
 
 
@@ -132,10 +132,7 @@ def test_ahead_fuses_the_predictions_for_the_place_further_on():
     frames = [(0.0, [9.0, 9.0, 0.3], [1.0, 1.0, 4.0]), (1.0, [9.0, 0.1, 9.0], [1.0, 1.0, 1.0])]
 
     def fused(mode, ahead):
-        fusion = EvidentialFusion(K, mode=mode)
-        for d, x, var in frames:
-            out = fusion.update(d, np.asarray(x), _nig_with_var(var), ahead=ahead)
-        return out
+        return _drive(EvidentialFusion(K, mode=mode), frames, ahead)
 
     assert fused("none", 1.0).control == 0.1 and fused("none", 0.0).control == 9.0
     assert fused("uniform", 1.0).control == pytest.approx(0.2) and fused("uniform", 1.0).n == 2
@@ -146,6 +143,27 @@ def test_ahead_fuses_the_predictions_for_the_place_further_on():
     assert fused("evidential", 1.0).age_m == pytest.approx(0.25 / 1.25)
     with pytest.raises(ValueError, match="ahead"):
         fused("none", 2.5)  # beyond the last lookahead
+
+
+def test_a_lead_between_bins_interpolates_the_fused_controls_of_the_two():
+    frames = [(0.0, [9.0, 9.0, 0.3], [1.0, 1.0, 4.0]), (1.0, [0.5, 0.1, 0.7], [1.0, 1.0, 1.0])]
+
+    def fused(mode, ahead):
+        return _drive(EvidentialFusion(K, mode=mode), frames, ahead)
+
+    # without fusion: this frame's own plan read between its lookaheads, 0.25 of the way to x_1
+    assert fused("none", 0.25).control == pytest.approx(0.75 * 0.5 + 0.25 * 0.1)
+    assert fused("none", 1.5).control == pytest.approx(0.5 * 0.1 + 0.5 * 0.7)
+    # X(2) = {x_1(1), x_2(0)} and X(3) = {x_2(1)}: 0.4 of the way from the first to the second
+    x2 = (0.1 * 1.0 + 0.3 * 0.25) / 1.25
+    ev = fused("evidential", 1.4)
+    assert ev.control == pytest.approx(0.6 * x2 + 0.4 * 0.7)
+    assert ev.n == 2 and fused("evidential", 1.6).n == 1
+    assert ev.age_m == pytest.approx(0.6 * 0.25 / 1.25)
+    # the lead is counted from this frame's bin, not rounded from d + ahead: a car just short of
+    # a bin edge commands the same plan as one just past it
+    near_edge = EvidentialFusion(K, mode="none")
+    assert near_edge.update(1.49, np.array([0.0, 1.0, 2.0]), ahead=0.5).control == pytest.approx(0.5)
 
 
 def test_age_is_the_weighted_distance_back_the_fused_predictions_were_made():

@@ -55,6 +55,20 @@ def test_latency_rate_limit_and_curvature_limit():
     assert st.curvature == pytest.approx(p.max_curvature)
 
 
+def test_a_command_within_the_steering_rate_is_logged_two_frames_later():
+    # a frame's OXTS packet is read before its command; the latency holds the command one frame and
+    # the wheels reach it within the next, so the curvature logged with frame j + 2 is frame j's
+    # command: the lead (`Runtime(lead_s=0.2)`) that gives back a label's timing
+    car = Vehicle(VehicleParams(), speed=5.0)
+    commands = 0.1 * np.sin(0.1 * np.arange(80))  # at most 0.01 1/m a frame, within the rate limit
+    logged = []
+    for c in commands:
+        logged.append(car.state.curvature)
+        car.step(float(c), 5.0)
+    np.testing.assert_allclose(logged[2:], commands[:-2], atol=1e-12)
+    assert np.abs(np.asarray(logged[1:]) - commands[:-1]).max() > 0.005  # one frame is not enough
+
+
 def test_speed_limits_and_no_reversing():
     car = Vehicle(VehicleParams(max_decel=4.0), speed=3.0)
     assert car.step(0.0, 0.0).speed == 3.0  # latency: still heading for 3 m/s

@@ -14,8 +14,12 @@ weighted sum by the count |X(b)| once more; that is the weighted mean shrunk by 
 weighted mean, so we implement the weighted mean itself.
 
 With `ahead` > 0 (not the paper's) the control returned is that for the place `ahead` metres on,
-X(b + a) = {x_a(b), x_{a+1}(b - 1), ...} with a = `ahead` in bins: a steering actuator with a
-delay drives a command that much later, and the labels are the curvature the car drove.
+X(b + a) = {x_a(b), x_{a+1}(b - 1), ...} with a = `ahead` in spacings: a steering actuator with
+a delay drives a command that much later, and the labels are the curvature the car drove. A lead
+falls between bins in general, so the fused controls of the two bins around b + a are
+interpolated linearly (without fusion: this frame's prediction at `ahead`, interpolated between
+its lookaheads); rounding it to a bin would make the lead jump by a spacing as the car crosses
+bin edges.
 
 With `window_s` (not the paper's) only the predictions made within the last window_s seconds are
 fused. The buffer spans K spacings of road, and the fused command leans on predictions made about
@@ -57,6 +61,8 @@ class Fused:
     (1 / sum(lambda) for evidential, mean Var / n for uniform, Var of x_0 for none; NaN without
     variances); n: how many predictions were fused; age_m: how far back (m) the fused predictions
     were made, their weighted mean distance (0 for none): how much the fusion lags the car.
+    For a lead between two bins, control, variance and age are interpolated between them and n is
+    the nearer one's.
     """
 
     control: float
@@ -139,7 +145,13 @@ class EvidentialFusion:
         for old in [k for k in self._store if k <= b - self.lookaheads]:
             del self._store[old]
         # bins beyond b hold nothing yet, so X(b + a) starts at x_a(b)
-        return self._fuse(self.bin_of(d + ahead), b, t)
+        a, f = divmod(ahead / self.spacing, 1.0)
+        near = self._fuse(b + int(a), b, t)
+        if f < 1e-9:
+            return near
+        far = self._fuse(b + int(a) + 1, b, t)
+        return Fused((1.0 - f) * near.control + f * far.control, (1.0 - f) * near.variance + f * far.variance,
+                     near.n if f < 0.5 else far.n, (1.0 - f) * near.age_m + f * far.age_m)
 
     def candidates(self, b: int, t: float | None = None,
                    now: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
