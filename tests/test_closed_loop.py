@@ -18,6 +18,7 @@ from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyContro
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
 from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start  # noqa: E402
+from lidarnav.files import json_safe  # noqa: E402
 from lidarnav.models import nig_from_raw  # noqa: E402
 from lidarnav.sim.driver import LanePath, lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402
@@ -280,6 +281,21 @@ def test_evaluation_gives_the_same_runs_in_worker_processes_and_resumes_from_its
     assert late.key(THIN) != jobs[0].key(THIN) and "2 m along" in commands._Driver(tmp_path, THIN).controller(late).label
     with pytest.raises(ValueError, match="window"):
         commands.drive_jobs(scenarios, [], [], expert=True, fusion_window_s=0.0)
+
+
+def test_a_tour_is_driven_leg_by_leg_as_jobs_of_their_own_with_the_same_records(town):
+    from lidarnav.eval import commands
+
+    tour = Scenario("intersections", "tour", str(town.osm), 0, LoopConfig(faults=None), distance_m=200.0)
+    job, = commands.drive_jobs([tour], [], [], expert=True)
+    legs = tour.plan(town.network.graph())
+    planned = commands.by_leg([job], {str(town.osm): town.network.graph()})
+    assert len(legs) >= 2 and [(j.leg, m) for j, m in planned] == [(i, 200.0) for i in range(len(legs))]
+    assert len({j.key(THIN) for j, _ in planned} | {job.key(THIN)}) == len(legs) + 1
+    whole = commands._Driver(town.osm.parent, THIN).run(job)  # every leg in one job
+    split = commands.evaluate([job], THIN, progress=False)["results"]
+    assert [r["junctions"] for r in split] == [r["junctions"] for r in whole]
+    assert _without_timing(split) == _without_timing(json_safe(whole))
 
 
 class GpsRecorder(Constant):

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarnav.data.routemap import ROAD_CHANNEL, ROUTE_CHANNEL, MapConfig, RouteMapper, match_to_route, pixels_to_metres, render_map
+from lidarnav.data.routemap import (ROAD_CHANNEL, ROUTE_CHANNEL, MapConfig, Polylines, RouteMapper, match_to_route,
+                                    pixels_to_metres, render_map)
 
 KREMS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm" / "krems.osm.pbf"
 CFG = MapConfig(size=64, extent=80.0)
@@ -34,6 +35,25 @@ def test_heading_up_rendering():
     assert facing_east[:, 54].max() == 0  # nothing to the right
     both = render_map([road], road, car, math.pi / 2, CFG)
     assert np.array_equal(both[ROAD_CHANNEL], both[ROUTE_CHANNEL])
+
+
+def test_polylines_near_keeps_every_line_that_passes_within_reach():
+    rng = np.random.default_rng(3)
+    lines = [np.cumsum(rng.normal(0.0, 15.0, (rng.integers(1, 6), 2)), axis=0) + rng.uniform(-200, 200, 2)
+             for _ in range(60)]
+    index = Polylines(lines)
+    for _ in range(40):
+        position, reach = rng.uniform(-200, 200, 2), float(rng.uniform(5.0, 60.0))
+        near = set(index.near(position, reach))
+        for i, line in enumerate(lines):
+            # the reference: points every 0.05 of each segment, against the box of half-side reach
+            t = np.linspace(0.0, 1.0, 21)[:, None, None]
+            dense = (line[:-1] + t * (line[1:] - line[:-1])).reshape(-1, 2) if len(line) >= 2 else np.zeros((0, 2))
+            if len(dense) and np.abs(dense - position).max(axis=1).min() <= reach:
+                assert i in near
+            if len(line) < 2 or np.abs(line - position).max(axis=1).min() > reach + np.abs(np.diff(line, axis=0)).max():
+                assert i not in near  # no vertex within reach plus the longest segment: left out
+    assert Polylines([]).near(np.zeros(2), 10.0) == []
 
 
 def test_match_to_route_follows_driving_order():

@@ -34,7 +34,7 @@ import numpy as np
 from lidarnav.data.corners import KERB_RADIUS_M, JunctionCorner, junction_corners
 from lidarnav.data.drive import Drive
 from lidarnav.data.osm import RoadNetwork
-from lidarnav.data.routemap import heading_up_pixels, metres_to_pixels, near_line
+from lidarnav.data.routemap import Polylines, heading_up_pixels, metres_to_pixels
 
 
 @dataclass(frozen=True)
@@ -116,9 +116,9 @@ class RoadSurfaceRegistration:
                  corners: list[JunctionCorner] = ()):
         if len(roads) != len(widths):
             raise ValueError(f"{len(roads)} roads but {len(widths)} widths")
-        self.roads = [np.asarray(r, dtype=np.float64) for r in roads]
+        self.roads = Polylines(roads)
         self.widths = [float(w) for w in widths]
-        self.corners = [np.vstack([c.corner, c.arc]) for c in corners]  # paved polygons
+        self.corners = Polylines([np.vstack([c.corner, c.arc]) for c in corners])  # paved polygons
         self.config = config
         self.size = int(round(config.grid_m / config.cell_m))
         self.margin = int(round(config.search_m / config.cell_m))
@@ -148,16 +148,15 @@ class RoadSurfaceRegistration:
         shape = (n, n)
         image = Image.new("L", shape, 0)
         draw = ImageDraw.Draw(image)
-        for line, width in zip(self.roads, self.widths):
-            if near_line(line, position, n * self.config.cell_m * 0.75):
-                rows, cols = heading_up_pixels(line, position, yaw, shape, self.config.cell_m)
-                # PIL's pixel i spans [i, i + 1): its centre is at i + 0.5, ours at i
-                draw.line(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255,
-                          width=max(1, int(round(width / self.config.cell_m))), joint="curve")
-        for polygon in self.corners:
-            if near_line(polygon, position, n * self.config.cell_m * 0.75):
-                rows, cols = heading_up_pixels(polygon, position, yaw, shape, self.config.cell_m)
-                draw.polygon(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255)
+        reach = n * self.config.cell_m * 0.75
+        for i in self.roads.near(position, reach):
+            rows, cols = heading_up_pixels(self.roads.lines[i], position, yaw, shape, self.config.cell_m)
+            # PIL's pixel i spans [i, i + 1): its centre is at i + 0.5, ours at i
+            draw.line(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255,
+                      width=max(1, int(round(self.widths[i] / self.config.cell_m))), joint="curve")
+        for i in self.corners.near(position, reach):
+            rows, cols = heading_up_pixels(self.corners.lines[i], position, yaw, shape, self.config.cell_m)
+            draw.polygon(list(zip((cols + 0.5).tolist(), (rows + 0.5).tolist())), fill=255)
         return np.where(np.asarray(image) > 0, 1.0, -1.0)
 
     def measure(self, scan: np.ndarray, guess: np.ndarray, yaw: float) -> Registration | None:

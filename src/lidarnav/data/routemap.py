@@ -119,14 +119,33 @@ def heading_up_pixels(xy: np.ndarray, position: np.ndarray, yaw: float, shape: t
     return metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, resolution)
 
 
-def near_line(line: np.ndarray, position: np.ndarray, reach: float) -> bool:
-    """Whether a polyline [N, 2] may pass within `reach` (m, per axis) of `position`: some vertex
-    lies within reach plus its longest segment."""
-    return len(line) >= 2 and bool(np.min(np.abs(line - position).max(axis=1)) <= reach + np.abs(np.diff(line, axis=0)).max())
+class Polylines:
+    """Polylines [N_i, 2] (m) drawn again and again around a moving position: `near` picks, in one
+    vectorised test over all their vertices, those that may pass within `reach` (m, per axis) of
+    it: some vertex lies within reach plus the line's longest segment (a line of fewer than two
+    vertices never does)."""
+
+    def __init__(self, lines: Sequence[np.ndarray]) -> None:
+        self.lines = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for line in lines]
+        self._kept = np.array([i for i, line in enumerate(self.lines) if len(line) >= 2], dtype=np.int64)
+        kept = [self.lines[i] for i in self._kept]
+        self._vertices = np.concatenate(kept) if kept else np.zeros((0, 2))
+        self._starts = np.cumsum([0] + [len(line) for line in kept[:-1]], dtype=np.int64)
+        self._longest = np.array([np.abs(np.diff(line, axis=0)).max() for line in kept])
+
+    def __len__(self) -> int:
+        return len(self.lines)
+
+    def near(self, position: np.ndarray, reach: float) -> list[int]:
+        """Indices of the lines that may pass within `reach` of `position` (east, north m)."""
+        if not len(self._kept):
+            return []
+        gap = np.minimum.reduceat(np.abs(self._vertices - position).max(axis=1), self._starts)
+        return self._kept[gap <= reach + self._longest].tolist()
 
 
 def render_map(
-    roads: Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
+    roads: Polylines | Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
 ) -> np.ndarray:
     """Heading-up image uint8 [2, size, size] around `position` (east, north m), facing yaw (0 east, CCW).
 
@@ -137,14 +156,15 @@ def render_map(
     shape = (config.size, config.size)
     reach = config.extent * 0.75  # beyond the image corners (extent / sqrt(2))
     out = np.zeros((2, *shape), dtype=np.uint8)
-    for channel, lines, width in ((ROAD_CHANNEL, roads, config.road_width), (ROUTE_CHANNEL, [] if route is None else [route], config.route_width)):
+    roads = roads if isinstance(roads, Polylines) else Polylines(roads)
+    routes = Polylines([] if route is None else [route])
+    for channel, lines, width in ((ROAD_CHANNEL, roads, config.road_width), (ROUTE_CHANNEL, routes, config.route_width)):
         image = Image.new("L", (config.size, config.size), 0)
         draw = ImageDraw.Draw(image)
         px = 2 * max(0, round((width / config.resolution - 1) / 2)) + 1  # odd: centred on the line
-        for line in lines:
-            if near_line(line, position, reach):
-                rows, cols = heading_up_pixels(line, position, yaw, shape, config.resolution)
-                draw.line(list(zip(cols.tolist(), rows.tolist())), fill=255, width=px, joint="curve")
+        for i in lines.near(position, reach):
+            rows, cols = heading_up_pixels(lines.lines[i], position, yaw, shape, config.resolution)
+            draw.line(list(zip(cols.tolist(), rows.tolist())), fill=255, width=px, joint="curve")
         out[channel] = np.asarray(image)
     return out
 
@@ -158,7 +178,7 @@ class RouteMapper:
         self.network = read_osm(map_path)
         self.config = config
         proj = self.network.projection
-        self.roads = [road.xy for road in self.network.roads]
+        self.roads = Polylines([road.xy for road in self.network.roads])
         self.route = np.stack(proj.to_xy(route_latlon[:, 0], route_latlon[:, 1]), axis=1)
         graph = self.network.graph()
         self.junctions = np.array(

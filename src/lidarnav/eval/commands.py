@@ -84,21 +84,23 @@ class Job:
     fusion_window_s: float | None = None  # Runtime's fusion_window_s
     timing_sigma: float = 0.0  # the expert's (ExpertReference)
     localise: bool | None = None  # Runtime's localise (None: as the checkpoint was trained)
+    leg: int | None = None  # which of the scenario's legs (Scenario.plan) to drive; None: all
 
     def key(self, lidar: LidarConfig) -> str:
         """What identifies a finished job in a journal: the scenario with all its settings, the
         LiDAR, the controller and the checkpoint's bytes (a retrained file under the same name,
-        or another --lane-m, is another job)."""
+        or another --lane-m, is another job), and the leg."""
         settings = hashlib.sha1(repr((self.scenario, lidar)).encode()).hexdigest()[:12]
+        leg = "" if self.leg is None else f" | leg {self.leg}"
         if self.checkpoint is None:
             timing = f" | timing {self.timing_sigma:g} m" if self.timing_sigma else ""
-            return f"{self.scenario.name}@{settings} | expert{timing}"
+            return f"{self.scenario.name}@{settings} | expert{timing}{leg}"
         digest = hashlib.sha1(Path(self.checkpoint).read_bytes()).hexdigest()[:12]
         return (f"{self.scenario.name}@{settings} | {Path(self.checkpoint).name}@{digest} | {self.fusion}"
                 f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
                 + (f" | lead {self.lead_s:g} s" if self.lead_s else "")
                 + (f" | window {self.fusion_window_s:g} s" if self.fusion_window_s is not None else "")
-                + ("" if self.localise is None else f" | localise={self.localise}"))
+                + ("" if self.localise is None else f" | localise={self.localise}") + leg)
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
@@ -156,9 +158,10 @@ class _Driver:
         if sc.town not in self.towns:
             self.towns[sc.town] = Town.load(sc.write_town(self.folder), self.lidar, seed=0)
         town = self.towns[sc.town]
+        legs = sc.plan(town.network.graph())
         return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
                                                sc.rotation, sc.distance_m, sc.duration_s), job.fusion)
-                for path, start in sc.plan(town.network.graph())]
+                for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]
 
 
 _worker: _Driver | None = None
@@ -188,9 +191,26 @@ def read_journal(path: Path) -> dict[str, list[dict]]:
     return done
 
 
+def by_leg(jobs: Sequence[Job], graphs: dict) -> list[tuple[Job, float]]:
+    """The jobs with a scenario of several legs (the junction tour) split into one job per leg,
+    so that worker processes share a tour; each with the metres it plans to drive, to start the
+    longest first. `graphs`: each scenario town's road graph (RoadNetwork.graph)."""
+    plans, out = {}, []
+    for job in jobs:
+        sc = job.scenario
+        if sc not in plans:
+            limit = sc.distance_m if sc.distance_m is not None else math.inf
+            plans[sc] = [min(path.length - start, limit) for path, start in sc.plan(graphs[sc.town])]
+        metres = plans[sc]
+        out += ([(job, metres[0])] if len(metres) == 1 else
+                [(replace(job, leg=i), m) for i, m in enumerate(metres)])
+    return out
+
+
 def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: bool = True,
              workers: int = 1, journal: Path | None = None) -> dict:
-    """Run the jobs, `workers` processes side by side; results (in job order) and towns.
+    """Run the jobs, `workers` processes side by side, longest first, a tour's legs as jobs of
+    their own (by_leg); results (in job order, legs in order) and towns.
 
     Episodes are seeded, so the results do not depend on the number of workers. With a journal,
     each finished job is appended to it as one JSON line, and jobs already there are not run again:
@@ -198,15 +218,18 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
     """
     wall = time.perf_counter()
     done = read_journal(journal) if journal is not None else {}
-    keys = [job.key(lidar) for job in jobs]
-    todo = [(key, job) for key, job in zip(keys, jobs) if key not in done]
-    with tempfile.TemporaryDirectory() as tmp, tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="drive",
-                                                    unit="run", disable=not progress) as bar:
+    with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        towns = {}
+        networks = {}
         for sc in (job.scenario for job in jobs):
-            if sc.town not in towns:  # road polylines for the report's maps
-                towns[sc.town] = [np.round(r.xy, 2).tolist() for r in read_osm(sc.write_town(folder)).roads]
+            if sc.town not in networks:
+                networks[sc.town] = read_osm(sc.write_town(folder))
+        towns = {name: [np.round(r.xy, 2).tolist() for r in net.roads] for name, net in networks.items()}  # for the report's maps
+        planned = by_leg(jobs, {name: net.graph() for name, net in networks.items()})
+        keys = [job.key(lidar) for job, _ in planned]
+        todo = sorted(((key, job, metres) for key, (job, metres) in zip(keys, planned) if key not in done),
+                      key=lambda item: -item[2])
+        bar = tqdm(total=len(planned), initial=len(planned) - len(todo), desc="drive", unit="run", disable=not progress)
 
         def finish(key: str, records: list[dict]) -> None:
             done[key] = records = json_safe(records)  # as a resumed run reads them back
@@ -217,20 +240,21 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
                     os.fsync(f.fileno())
             bar.update()
 
-        if workers <= 1 or len(todo) <= 1:
-            driver = _Driver(folder, lidar)
-            for key, job in todo:
-                finish(key, driver.run(job))
-        else:
-            threads = max(1, (os.cpu_count() or 1) // workers)
-            with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_start_worker, initargs=(folder, lidar, threads)) as pool:
-                running = {pool.submit(_run_in_worker, job): key for key, job in todo}
-                for future in as_completed(running):
-                    finish(running[future], future.result())
+        with bar:
+            if workers <= 1 or len(todo) <= 1:
+                driver = _Driver(folder, lidar)
+                for key, job, _ in todo:
+                    finish(key, driver.run(job))
+            else:
+                threads = max(1, (os.cpu_count() or 1) // workers)
+                with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=_start_worker, initargs=(folder, lidar, threads)) as pool:
+                    running = {pool.submit(_run_in_worker, job): key for key, job, _ in todo}
+                    for future in as_completed(running):
+                        finish(running[future], future.result())
     results = [record for key in keys for record in done[key]]
     wall = time.perf_counter() - wall
-    driven = sum(r["metrics"]["duration_s"] for key, _ in todo for r in done[key])
+    driven = sum(r["metrics"]["duration_s"] for key, *_ in todo for r in done[key])
     return {"results": results, "towns": towns, "lidar_azimuth_steps": lidar.azimuth_steps,
             "throughput": {"simulated_s": driven, "wall_s": wall, "workers": workers,
                            "realtime_factor": driven / wall if wall > 0 else math.nan}}

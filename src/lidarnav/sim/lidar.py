@@ -75,6 +75,7 @@ class LidarSensor:
         e, a = np.meshgrid(el, az)  # azimuth-major: one firing of all lasers per step
         self.directions = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)],
                                    -1).reshape(-1, 3).astype(np.float32)
+        self._axes = np.ascontiguousarray(self.directions.T)  # [3, R]: each axis contiguous, for the loops below
 
     @property
     def rays_per_scan(self) -> int:
@@ -92,9 +93,10 @@ class LidarSensor:
         `directions` are unit vectors in the sensor frame (default: the beam pattern); misses give
         range inf and triangle id -1.
         """
-        d = self.directions if directions is None else np.asarray(directions, np.float32).reshape(-1, 3)
+        axes = self._axes if directions is None else np.ascontiguousarray(
+            np.asarray(directions, np.float32).reshape(-1, 3).T)
         m = self.sensor_matrix(pose).astype(np.float32)
-        rays = np.empty((len(d), 6), np.float32)
+        rays = np.empty((axes.shape[1], 6), np.float32)
         rays[:, :3] = m[:3, 3]
         # rotate with elementwise ops, not a BLAS matmul: BLAS worker threads keep spinning after
         # the call and take the cores from Embree's ray casting (a cast then costs twice as long).
@@ -102,9 +104,9 @@ class LidarSensor:
         r = m[:3, :3]
         for k in range(3):
             col = rays[:, 3 + k]
-            np.multiply(d[:, 0], r[k, 0], out=col)
-            col += d[:, 1] * r[k, 1]
-            col += d[:, 2] * r[k, 2]
+            np.multiply(axes[0], r[k, 0], out=col)
+            col += axes[1] * r[k, 1]
+            col += axes[2] * r[k, 2]
         dw = rays[:, 3:]
         ans = self._scene.cast_rays(self._o3d.core.Tensor(rays), nthreads=self.config.threads)
         t = ans["t_hit"].numpy()
@@ -129,8 +131,10 @@ class LidarSensor:
         keep = (rng.random(len(idx)) >= c.drop_prob) & (cos >= c.grazing_cos)
         keep &= inten >= rng.random(len(idx)) * c.min_intensity
         r = t[idx] + rng.normal(0.0, c.range_noise, len(idx)).astype(np.float32)
-        # only the kept returns are built (np.take: fancy row indexing is 5x slower)
-        out = np.empty((int(keep.sum()), 4), np.float32)
-        np.multiply(np.take(self.directions, idx[keep], axis=0), r[keep][:, None], out=out[:, :3])
+        # only the kept returns are built, one axis at a time (np.take on contiguous rows)
+        kept, r = idx[keep], r[keep]
+        out = np.empty((len(kept), 4), np.float32)
+        for k in range(3):
+            np.multiply(np.take(self._axes[k], kept), r, out=out[:, k])
         out[:, 3] = inten[keep]
         return out
