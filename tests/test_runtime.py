@@ -1,4 +1,5 @@
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -8,7 +9,7 @@ from torch import nn
 from lidarnav.data.dataset import PrepareConfig
 from lidarnav.data.labels import LabelConfig
 from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
-from lidarnav.data.routemap import RouteMapper
+from lidarnav.data.routemap import MapConfig, RouteMapper
 from lidarnav.deploy import GpsFix, Odometry, Runtime
 from lidarnav.models import Policy, PolicyConfig, nig_from_raw
 from lidarnav.models.checkpoint import policy_record, save_checkpoint
@@ -166,6 +167,13 @@ def test_route_map_follows_the_gps_fix(tmp_path):
     roads, no_route = blind.seen[-1][1][0].numpy()
     assert no_route.max() == 0.0 and roads.max() == 1.0  # roads drawn, the route left out
     assert np.array_equal(roads, policy.seen[-1][1][0, 0].numpy())
+    thin = StandIn(uses_map=True)  # trained on maps of another size and stroke: drawn as its cache was
+    cache_map = MapConfig(size=32, extent=40.0, route_width=1.0)
+    Runtime(thin, prepare=replace(PREP, map=cache_map), localise=False).step(
+        _scan(rng), Odometry(0.0, 10.0, 0.0), GpsFix(float(lat), float(lon), 0.0), route)
+    ahead = thin.seen[-1][1][0, 1, :12].numpy()
+    assert ahead.shape == (12, 32) and (ahead.sum(axis=1) == 1.0).all()  # one pixel wide, against three
+    assert (image[:20].sum(axis=1) == 3.0).all()
     rt.step(_scan(rng), Odometry(0.3, 10.0, 0.0), None, route)  # GPS lost: a black map
     assert policy.seen[-1][1].max() == 0.0
     with pytest.raises(ValueError, match="route"):

@@ -339,7 +339,8 @@ def _prepare_command(args: argparse.Namespace) -> int:
         voxel_size=args.voxel_size,
         min_range=args.min_range,
         labels=LabelConfig(k=args.k, spacing=args.spacing, min_speed=args.min_speed),
-        map=MapConfig(size=args.map_size, extent=args.map_extent),
+        map=MapConfig(size=args.map_size, extent=args.map_extent, road_width=args.map_road_width,
+                      route_width=args.map_route_width),
         feats_dtype=args.feats_dtype,
         shard_size=args.shard_size,
         localise=args.localise,
@@ -363,6 +364,10 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-speed", type=float, default=LabelConfig.min_speed, help="drop frames slower than this, m/s (default %(default)s)")
     p.add_argument("--map-size", type=int, default=MapConfig.size, help="route map pixels (default %(default)s)")
     p.add_argument("--map-extent", type=float, default=MapConfig.extent, help="metres the route map covers (default %(default)s)")
+    p.add_argument("--map-road-width", type=float, default=MapConfig.road_width,
+                   help="metres wide the map draws every road (default %(default)s)")
+    p.add_argument("--map-route-width", type=float, default=MapConfig.route_width,
+                   help="metres wide the map draws the route (default %(default)s)")
     p.add_argument("--feats-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--shard-size", type=int, default=256, help="samples per shard (default %(default)s)")
     p.add_argument("--no-localise", dest="localise", action="store_false",

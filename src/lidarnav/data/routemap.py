@@ -198,21 +198,24 @@ class RouteMapper:
         turning = ((d <= before) & (d >= -after)).any(axis=1)
         return np.where(turning, MANEUVERS.index("turn"), MANEUVERS.index("lane_stable")).astype(np.int8)
 
-    def render_frame(self, position: np.ndarray, yaw: float, progress: float, behind: float = 20.0) -> np.ndarray:
+    def render_frame(self, position: np.ndarray, yaw: float, progress: float, behind: float = 20.0,
+                     config: MapConfig | None = None) -> np.ndarray:
         """The map uint8 [2, size, size] at `position` (east, north m: the GPS fix or the localised
-        estimate, `lidarnav.data.localise`), heading yaw (rad) and route progress (m).
+        estimate, `lidarnav.data.localise`), heading yaw (rad) and route progress (m), drawn as
+        `config` says (default this mapper's: a policy's runtime passes the map its cache had).
 
         The route channel shows the route from `behind` metres before the matched point onwards,
         so the part already driven does not compete with the way ahead. A frame without a
         position or heading gets a black map, as when GPS is lost.
         """
+        config = config or self.config
         p = np.asarray(position, dtype=np.float64)
         if not (np.isfinite(p).all() and np.isfinite(yaw)):
-            return np.zeros((2, self.config.size, self.config.size), dtype=np.uint8)
+            return np.zeros((2, config.size, config.size), dtype=np.uint8)
         cut = progress - behind
         start = [np.interp(cut, self._arc, self.route[:, 0]), np.interp(cut, self._arc, self.route[:, 1])]
         route = np.concatenate([[start], self.route[self._arc > cut]])
-        return render_map(self.roads, route, p, float(yaw), self.config)
+        return render_map(self.roads, route, p, float(yaw), config)
 
     def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """Maps uint8 [F, 2, size, size] at GPS fixes in driving order (lat, lon degrees; yaw rad)."""

@@ -200,7 +200,7 @@ class Runtime:
             image = np.zeros((2, size, size), np.uint8)  # GPS lost: what the cache renders then
         else:
             progress = self._track.advance(position)
-            image = route.render_frame(position, heading, progress)
+            image = route.render_frame(position, heading, progress, config=self.prepare.map)
             if not self.show_route:
                 image[ROUTE_CHANNEL] = 0
         return torch.from_numpy(image)[None].to(torch.float32) / 255.0, progress
