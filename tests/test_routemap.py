@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lidarnav.data.routemap import (ROAD_CHANNEL, ROUTE_CHANNEL, MapConfig, Polylines, RouteMapper, match_to_route,
-                                    pixels_to_metres, render_map)
+from lidarnav.data.routemap import (ROAD_CHANNEL, ROUTE_CHANNEL, ROUTE_FLOOR, MapConfig, Polylines, RouteMapper,
+                                    match_to_route, metres_to_pixels, pixels_to_metres, render_map)
 
 KREMS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm" / "krems.osm.pbf"
 CFG = MapConfig(size=64, extent=80.0)
@@ -35,6 +35,33 @@ def test_heading_up_rendering():
     assert facing_east[:, 54].max() == 0  # nothing to the right
     both = render_map([road], road, car, math.pi / 2, CFG)
     assert np.array_equal(both[ROAD_CHANNEL], both[ROUTE_CHANNEL])
+
+
+def test_a_faded_route_tells_the_approach_of_an_acute_corner_from_its_exit_leg():
+    # a 144 deg left corner 20 m ahead: the exit leg comes back 36 deg beside the approach
+    car = np.array([0.0, 0.0])
+    node = np.array([0.0, 20.0])
+    exit_leg = node + np.outer(np.linspace(0.0, 40.0, 9), [-math.sin(math.radians(36)), -math.cos(math.radians(36))])
+    route = np.concatenate([[[0.0, -20.0]], [node], exit_leg[1:]])
+    config = MapConfig(size=64, extent=80.0, route_width=1.25, route_fade=60.0)
+    image = render_map([], route, car, math.pi / 2, config, car_arc=20.0)[ROUTE_CHANNEL].astype(int)
+    binary = render_map([], route, car, math.pi / 2, MapConfig(size=64, extent=80.0, route_width=1.25))[ROUTE_CHANNEL]
+    assert set(np.unique(binary)) == {0, 255}
+    assert np.array_equal(image > 0, binary > 0)  # the same strokes, only their brightness differs
+
+    def brightness(point: np.ndarray) -> int:
+        r, c = (int(round(v)) for v in metres_to_pixels(point[1], -point[0], (64, 64), config.resolution))
+        return image[r - 1:r + 2, c - 1:c + 2].max()
+
+    behind, at_car = brightness(np.array([0.0, -10.0])), brightness(car)
+    approach = [brightness(np.array([0.0, d])) for d in (5.0, 10.0, 15.0)]
+    exit_pixels = [brightness(node + 12.0 * np.array([-math.sin(math.radians(36)), -math.cos(math.radians(36))]))]
+    assert behind == at_car == 255
+    assert at_car > approach[0] > approach[1] > approach[2]  # dimmer with every metre ahead
+    assert exit_pixels[0] < approach[2]  # the exit leg, 32 m ahead along the route, is dimmer than the approach
+    assert image.max() == 255 and image[image > 0].min() >= ROUTE_FLOOR
+    with pytest.raises(ValueError, match="route_fade"):
+        MapConfig(route_fade=-1.0)
 
 
 def test_polylines_near_keeps_every_line_that_passes_within_reach():

@@ -340,7 +340,7 @@ def _prepare_command(args: argparse.Namespace) -> int:
         min_range=args.min_range,
         labels=LabelConfig(k=args.k, spacing=args.spacing, min_speed=args.min_speed),
         map=MapConfig(size=args.map_size, extent=args.map_extent, road_width=args.map_road_width,
-                      route_width=args.map_route_width),
+                      route_width=args.map_route_width, route_fade=args.map_route_fade),
         feats_dtype=args.feats_dtype,
         shard_size=args.shard_size,
         localise=args.localise,
@@ -368,6 +368,10 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
                    help="metres wide the map draws every road (default %(default)s)")
     p.add_argument("--map-route-width", type=float, default=MapConfig.route_width,
                    help="metres wide the map draws the route (default %(default)s)")
+    p.add_argument("--map-route-fade", type=float, default=MapConfig.route_fade,
+                   help="draw the route dimmer with every metre ahead of the car, down to a quarter at this many "
+                        "metres, so that the map says which leg of a sharp corner comes first (default %(default)s: "
+                        "all of it at full brightness)")
     p.add_argument("--feats-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--shard-size", type=int, default=256, help="samples per shard (default %(default)s)")
     p.add_argument("--no-localise", dest="localise", action="store_false",

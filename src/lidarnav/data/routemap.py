@@ -23,6 +23,7 @@ import numpy as np
 from lidarnav.data.drive import MANEUVERS
 
 ROAD_CHANNEL, ROUTE_CHANNEL = 0, 1
+ROUTE_FLOOR = 64  # the faded route's brightness from MapConfig.route_fade metres ahead on
 
 
 def pixels_to_metres(
@@ -47,16 +48,22 @@ class MapConfig:
 
     Roads are drawn `road_width` metres wide (at least one pixel) whatever their OSM width, so
     that the image shows the network, not carriageway detail the GPS noise would blur anyway.
+
+    `route_fade` > 0 draws the route in the order it is driven: full brightness up to the car,
+    then dimmer with every metre ahead, down to ROUTE_FLOOR at `route_fade` metres and beyond.
+    Where a sharp corner's exit leg runs beside its approach, a binary route cannot say which
+    stroke comes first, so where along the approach the corner is; the fade says it.
     """
 
     size: int = 64
     extent: float = 80.0
     road_width: float = 3.0
     route_width: float = 3.0
+    route_fade: float = 0.0
 
     def __post_init__(self) -> None:
-        if self.size < 8 or self.extent <= 0:
-            raise ValueError(f"MapConfig needs size >= 8 and extent > 0: {self}")
+        if self.size < 8 or self.extent <= 0 or self.route_fade < 0:
+            raise ValueError(f"MapConfig needs size >= 8, extent > 0 and route_fade >= 0: {self}")
 
     @property
     def resolution(self) -> float:
@@ -145,11 +152,14 @@ class Polylines:
 
 
 def render_map(
-    roads: Polylines | Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig
+    roads: Polylines | Sequence[np.ndarray], route: np.ndarray | None, position: np.ndarray, yaw: float, config: MapConfig,
+    car_arc: float = 0.0,
 ) -> np.ndarray:
     """Heading-up image uint8 [2, size, size] around `position` (east, north m), facing yaw (0 east, CCW).
 
     `roads` and `route` are polylines in the same metres; see the module docstring for the frame.
+    `car_arc` is the car's arc length (m) along `route`, where a faded route (MapConfig.route_fade)
+    starts to dim.
     """
     from PIL import Image, ImageDraw
 
@@ -161,12 +171,40 @@ def render_map(
     for channel, lines, width in ((ROAD_CHANNEL, roads, config.road_width), (ROUTE_CHANNEL, routes, config.route_width)):
         image = Image.new("L", (config.size, config.size), 0)
         draw = ImageDraw.Draw(image)
-        px = 2 * max(0, round((width / config.resolution - 1) / 2)) + 1  # odd: centred on the line
+        px = _stroke_px(width, config.resolution)
         for i in lines.near(position, reach):
             rows, cols = heading_up_pixels(lines.lines[i], position, yaw, shape, config.resolution)
             draw.line(list(zip(cols.tolist(), rows.tolist())), fill=255, width=px, joint="curve")
         out[channel] = np.asarray(image)
+    if route is not None and config.route_fade > 0:
+        _fade(out[ROUTE_CHANNEL], np.asarray(route, dtype=np.float64), position, yaw, config, car_arc)
     return out
+
+
+def _stroke_px(width: float, resolution: float) -> int:
+    """Pixels wide a stroke of `width` m is drawn: odd, so that it is centred on the line."""
+    return 2 * max(0, round((width / resolution - 1) / 2)) + 1
+
+
+def _fade(image: np.ndarray, route: np.ndarray, position: np.ndarray, yaw: float, config: MapConfig,
+          car_arc: float) -> None:
+    """Dim the drawn route pixels of `image` [H, W] in place by how far ahead along the route they
+    lie: each takes the brightness of the nearest-driven route point within its stroke, so where
+    two legs' strokes touch, the leg driven first stays on top."""
+    rows, cols = np.nonzero(image)
+    if not len(rows):
+        return
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    step = config.resolution / 2
+    along = np.linspace(0.0, arc[-1], max(2, int(math.ceil(arc[-1] / step)) + 1))
+    points = np.stack([np.interp(along, arc, route[:, 0]), np.interp(along, arc, route[:, 1])], axis=1)
+    seen = np.abs(points - position).max(axis=1) <= config.extent * 0.75
+    r, c = heading_up_pixels(points[seen], position, yaw, image.shape, config.resolution)
+    fill = 255 - (255 - ROUTE_FLOOR) * np.clip((along[seen] - car_arc) / config.route_fade, 0.0, 1.0)
+    reach = _stroke_px(config.route_width, config.resolution) / 2 + 0.75  # px: a lit pixel's centre to its line
+    gap = np.hypot(rows[:, None] - r[None, :], cols[:, None] - c[None, :])
+    near = gap <= np.maximum(reach, gap.min(axis=1, keepdims=True))  # a stray pixel takes its nearest point
+    image[rows, cols] = np.rint(np.where(near, fill[None, :], 0.0).max(axis=1)).astype(np.uint8)
 
 
 class RouteMapper:
@@ -215,7 +253,7 @@ class RouteMapper:
         cut = progress - behind
         start = [np.interp(cut, self._arc, self.route[:, 0]), np.interp(cut, self._arc, self.route[:, 1])]
         route = np.concatenate([[start], self.route[self._arc > cut]])
-        return render_map(self.roads, route, p, float(yaw), config)
+        return render_map(self.roads, route, p, float(yaw), config, car_arc=progress - max(cut, 0.0))
 
     def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """Maps uint8 [F, 2, size, size] at GPS fixes in driving order (lat, lon degrees; yaw rad)."""
