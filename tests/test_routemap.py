@@ -41,7 +41,8 @@ def test_a_faded_route_tells_the_approach_of_an_acute_corner_from_its_exit_leg()
     # a 144 deg left corner 20 m ahead: the exit leg comes back 36 deg beside the approach
     car = np.array([0.0, 0.0])
     node = np.array([0.0, 20.0])
-    exit_leg = node + np.outer(np.linspace(0.0, 40.0, 9), [-math.sin(math.radians(36)), -math.cos(math.radians(36))])
+    out = np.array([-math.sin(math.radians(36)), -math.cos(math.radians(36))])  # the exit leg's direction
+    exit_leg = node + np.outer(np.linspace(0.0, 40.0, 9), out)
     route = np.concatenate([[[0.0, -20.0]], [node], exit_leg[1:]])
     config = MapConfig(size=64, extent=80.0, route_width=1.25, route_fade=60.0)
     image = render_map([], route, car, math.pi / 2, config, car_arc=20.0)[ROUTE_CHANNEL].astype(int)
@@ -55,10 +56,10 @@ def test_a_faded_route_tells_the_approach_of_an_acute_corner_from_its_exit_leg()
 
     behind, at_car = brightness(np.array([0.0, -10.0])), brightness(car)
     approach = [brightness(np.array([0.0, d])) for d in (5.0, 10.0, 15.0)]
-    exit_pixels = [brightness(node + 12.0 * np.array([-math.sin(math.radians(36)), -math.cos(math.radians(36))]))]
+    exit_12m = brightness(node + 12.0 * out)
     assert behind == at_car == 255
     assert at_car > approach[0] > approach[1] > approach[2]  # dimmer with every metre ahead
-    assert exit_pixels[0] < approach[2]  # the exit leg, 32 m ahead along the route, is dimmer than the approach
+    assert exit_12m < approach[2]  # the exit leg, 32 m ahead along the route, is dimmer than the approach
     assert image.max() == 255 and image[image > 0].min() >= ROUTE_FLOOR
     with pytest.raises(ValueError, match="route_fade"):
         MapConfig(route_fade=-1.0)

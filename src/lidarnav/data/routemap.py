@@ -23,7 +23,7 @@ import numpy as np
 from lidarnav.data.drive import MANEUVERS
 
 ROAD_CHANNEL, ROUTE_CHANNEL = 0, 1
-ROUTE_FLOOR = 64  # the faded route's brightness from MapConfig.route_fade metres ahead on
+ROUTE_FLOOR = 64  # a faded route's brightness at MapConfig.route_fade metres ahead and beyond
 
 
 def pixels_to_metres(
@@ -71,6 +71,17 @@ class MapConfig:
         return self.extent / self.size
 
 
+def arc_lengths(line: np.ndarray) -> np.ndarray:
+    """Arc length (m) at each vertex of a polyline [N, 2], 0 at the first."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+
+
+def point_at(line: np.ndarray, arc: np.ndarray, d: np.ndarray | float) -> np.ndarray:
+    """Points [..., 2] at arc lengths `d` along a polyline [N, 2] whose vertices' arc lengths are
+    `arc` (clamped to its ends)."""
+    return np.stack([np.interp(d, arc, line[:, 0]), np.interp(d, arc, line[:, 1])], axis=-1)
+
+
 def match_to_route(fixes: np.ndarray, route: np.ndarray, window: float = 60.0) -> np.ndarray:
     """Arc length (m) along the route polyline [R, 2] of the closest point to each fix [F, 2].
 
@@ -106,11 +117,10 @@ def route_turns(route: np.ndarray, junctions: np.ndarray, turn_angle: float = ma
     """
     if len(junctions) == 0:
         return np.zeros(0)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    arc = arc_lengths(route)
     near = np.linalg.norm(route[:, None, :] - junctions[None, :, :], axis=2).min(axis=1) <= snap
-    at = lambda d: np.stack([np.interp(d, arc, route[:, 0]), np.interp(d, arc, route[:, 1])], axis=-1)  # noqa: E731
     s = arc[near]
-    before, here, after = at(s - reach), at(s), at(s + reach)
+    before, here, after = (point_at(route, arc, d) for d in (s - reach, s, s + reach))
     h_in = np.arctan2(*(here - before)[:, ::-1].T)
     h_out = np.arctan2(*(after - here)[:, ::-1].T)
     turn = np.abs((h_out - h_in + math.pi) % (2 * math.pi) - math.pi) > turn_angle
@@ -194,10 +204,10 @@ def _fade(image: np.ndarray, route: np.ndarray, position: np.ndarray, yaw: float
     rows, cols = np.nonzero(image)
     if not len(rows):
         return
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    arc = arc_lengths(route)
     step = config.resolution / 2
     along = np.linspace(0.0, arc[-1], max(2, int(math.ceil(arc[-1] / step)) + 1))
-    points = np.stack([np.interp(along, arc, route[:, 0]), np.interp(along, arc, route[:, 1])], axis=1)
+    points = point_at(route, arc, along)
     seen = np.abs(points - position).max(axis=1) <= config.extent * 0.75
     r, c = heading_up_pixels(points[seen], position, yaw, image.shape, config.resolution)
     fill = 255 - (255 - ROUTE_FLOOR) * np.clip((along[seen] - car_arc) / config.route_fade, 0.0, 1.0)
@@ -222,7 +232,7 @@ class RouteMapper:
         self.junctions = np.array(
             [[graph.nodes[n]["x"], graph.nodes[n]["y"]] for n in graph if street_count(graph, n) >= 3]
         ).reshape(-1, 2)
-        self._arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route, axis=0), axis=1))])
+        self._arc = arc_lengths(self.route)
 
     def fixes(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
         """GPS fixes (degrees) -> [..., 2] east/north metres in the map's frame."""
@@ -251,8 +261,7 @@ class RouteMapper:
         if not (np.isfinite(p).all() and np.isfinite(yaw)):
             return np.zeros((2, config.size, config.size), dtype=np.uint8)
         cut = progress - behind
-        start = [np.interp(cut, self._arc, self.route[:, 0]), np.interp(cut, self._arc, self.route[:, 1])]
-        route = np.concatenate([[start], self.route[self._arc > cut]])
+        route = np.concatenate([[point_at(self.route, self._arc, cut)], self.route[self._arc > cut]])
         return render_map(self.roads, route, p, float(yaw), config, car_arc=progress - max(cut, 0.0))
 
     def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
