@@ -20,6 +20,10 @@ else from the curvature) and, when the drive has map.osm and route.json, the rou
 
 A shard or track is written under a temporary name and renamed into place, so a killed run
 leaves only whole ones, and a rerun skips them (resumable). `SampleCache` memory-maps the shards.
+
+`prepare(..., maps_from=CACHE)` (`--maps-from`) draws only the route maps again, with another
+MapConfig, and takes everything else from a cache of the same drives: a map encoding is tried in
+minutes, from drives whose scans were deleted after they were prepared.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ import logging
 import os
 import shutil
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -88,14 +92,28 @@ class PrepareConfig:
 # ---------------------------------------------------------------------------- writing
 
 
-def _save_shard(path: Path, arrays: dict[str, np.ndarray], bad: dict[int, str]) -> None:
+def _link(source: Path, target: Path) -> None:
+    """A hard link where the filesystem allows (shards are replaced whole, never written in place), else a copy."""
+    try:
+        os.link(source, target)
+    except OSError:
+        shutil.copyfile(source, target)
+
+
+def _save_shard(path: Path, arrays: dict[str, np.ndarray], bad: dict[int, str] | None = None,
+                linked: Sequence[Path] = ()) -> None:
+    """Write a shard's arrays, its bad frames (unless among the `linked` files of another shard)
+    and the `linked` files."""
     tmp = path.with_name("." + path.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)  # left by a killed run
     tmp.mkdir(parents=True)
     for name, array in arrays.items():
         np.save(tmp / f"{name}.npy", array)
-    (tmp / "bad_frames.json").write_text(json.dumps({str(k): v for k, v in sorted(bad.items())}))
+    for source in linked:
+        _link(source, tmp / source.name)
+    if bad is not None:
+        (tmp / "bad_frames.json").write_text(json.dumps({str(k): v for k, v in sorted(bad.items())}))
     os.replace(tmp, path)
 
 
@@ -189,17 +207,67 @@ def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareCon
     return arrays
 
 
-def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config: PrepareConfig = PrepareConfig()) -> dict:
+def _shards(drive: Drive, plan: tuple, config: PrepareConfig) -> list[tuple[str, np.ndarray]]:
+    """The drive's shards: name and label rows of each."""
+    n = len(plan[0].frames)
+    return [(f"{drive.name}-{start // config.shard_size:05d}", np.arange(start, min(start + config.shard_size, n)))
+            for start in range(0, n, config.shard_size)]
+
+
+def _redrawn_shard(source: Path, drive: Drive, plan: tuple) -> dict[str, np.ndarray]:
+    """The route maps of `source`'s samples (a shard of another cache, from the same drive and
+    labels) drawn again as `plan`'s mapper says; none for a drive without a map."""
+    labels, _, mapper, positions, progress = plan
+    if mapper is None:
+        return {}
+    row_of = {int(f): r for r, f in enumerate(labels.frames)}
+    rows = [row_of[int(f)] for f in np.load(source / "frame.npy")]
+    maps = [mapper.render_frame(positions[r], drive.oxts["yaw"][labels.frames[r]], progress[r]) for r in rows]
+    size = mapper.config.size
+    return {"map": np.stack(maps) if maps else np.zeros((0, 2, size, size), np.uint8)}
+
+
+def _maps_source(source: Path, config: PrepareConfig) -> Path:
+    """`source` if it is a cache prepared with `config` but for the map, else a ValueError."""
+    path = source / CONFIG_FILE
+    if not path.exists():
+        raise ValueError(f"{source} is not a sample cache (no {CONFIG_FILE}) to take the samples from")
+    found = PrepareConfig.from_json(json.loads(path.read_text()))
+    if replace(found, map=config.map) != config:
+        raise ValueError(f"{source} was prepared with other settings than the map's ({found.to_json()}); "
+                         "drawing new maps for its samples needs the same voxels, labels, shards and localisation")
+    return source
+
+
+def _take_track(drive: Drive, source: Path, out: Path) -> None:
+    """Link the localised track of `drive` from the cache `source` into `out`, or raise DriveError
+    (localising again would read the scans)."""
+    track = source / TRACKS / f"{drive.name}.npy"
+    if not track.exists():
+        raise DriveError(f"{source} holds no localised track of {drive.name}")
+    if not (out / TRACKS / track.name).exists():
+        (out / TRACKS).mkdir(exist_ok=True)
+        _link(track, out / TRACKS / track.name)
+
+
+def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config: PrepareConfig = PrepareConfig(),
+            maps_from: str | os.PathLike | None = None) -> dict:
     """Prepare drives into the cache at `out` (see the module docstring); returns a summary.
 
     Bad frames are reported (logged, and listed per shard) and skipped; so are drives that
     cannot give samples (no scans or no OXTS), with the reason. Shards already in the cache are
     kept, so an interrupted run picks up where it stopped.
+
+    With `maps_from`, a cache of the same drives prepared with `config` but for its `map`, only
+    the route maps are drawn (at the localised positions that cache keeps); the voxels, labels,
+    maneuvers and bad frames are its own, hard-linked where the filesystem allows. The drives'
+    scans are not read, so they may have been deleted; a drive that cache lacks is skipped.
     """
     out = Path(out)
     names = [Path(d).name for d in drives]
     if len(set(names)) != len(names):
         raise ValueError(f"drives must have distinct folder names, got {names}")
+    source = None if maps_from is None else _maps_source(Path(maps_from), config)
     _open_config(out, config)
     (out / SHARDS).mkdir(exist_ok=True)
     summary = {"samples": 0, "bad_frames": {}, "skipped_drives": {}, "shards_written": 0, "shards_kept": 0}
@@ -207,30 +275,42 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
     for path in drives:
         try:
             drive = Drive(path)
-            if not drive.has_scans:
+            if source is None and not drive.has_scans:
                 raise DriveError(f"{drive.path} has no scans (velodyne_points/data missing)")
-            plans.append((drive, _drive_plan(drive, config, out / TRACKS)))
+            if source is not None and config.localise:
+                _take_track(drive, source, out)
+            plan = _drive_plan(drive, config, out / TRACKS)
+            if source is not None and not all((source / SHARDS / name).is_dir() for name, _ in _shards(drive, plan, config)):
+                raise DriveError(f"{source} lacks shards of {drive.name}")
+            plans.append((drive, plan))
         except DriveError as err:
             log.error("skipping drive %s: %s", path, err)
             summary["skipped_drives"][Path(path).name] = str(err)
     with tqdm(total=sum(len(plan[0].frames) for _, plan in plans), desc="prepare", unit="frame") as bar:
         for drive, plan in plans:
-            n = len(plan[0].frames)
-            for start in range(0, n, config.shard_size):
-                rows = np.arange(start, min(start + config.shard_size, n))
-                shard = out / SHARDS / f"{drive.name}-{start // config.shard_size:05d}"
+            # reported as the scans are read, or those the source's shards list
+            bad = drive.bad_frames if source is None else {}
+            for name, rows in _shards(drive, plan, config):
+                shard = out / SHARDS / name
                 if shard.exists():
                     summary["shards_kept"] += 1
                     summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))
                     bar.update(len(rows))
                     continue
-                arrays = _build_shard(drive, plan, rows, config, bar)
-                in_shard = set(plan[0].frames[rows].tolist())
-                _save_shard(shard, arrays, {i: why for i, why in drive.bad_frames.items() if i in in_shard})
+                if source is None:
+                    arrays = _build_shard(drive, plan, rows, config, bar)
+                    in_shard = set(plan[0].frames[rows].tolist())
+                    _save_shard(shard, arrays, {i: why for i, why in drive.bad_frames.items() if i in in_shard})
+                else:
+                    arrays = _redrawn_shard(source / SHARDS / name, drive, plan)
+                    linked = [f for f in sorted((source / SHARDS / name).iterdir()) if f.name != "map.npy"]
+                    _save_shard(shard, arrays, linked=linked)
+                    bad.update({int(i): why for i, why in json.loads((shard / "bad_frames.json").read_text()).items()})
+                    bar.update(len(rows))
                 summary["shards_written"] += 1
-                summary["samples"] += len(arrays["frame"])
-            if drive.bad_frames:
-                summary["bad_frames"][drive.name] = dict(sorted(drive.bad_frames.items()))
+                summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))
+            if bad:
+                summary["bad_frames"][drive.name] = dict(sorted(bad.items()))
     return summary
 
 
@@ -345,7 +425,7 @@ def _prepare_command(args: argparse.Namespace) -> int:
         shard_size=args.shard_size,
         localise=args.localise,
     )
-    summary = prepare(args.drives, args.out, config)
+    summary = prepare(args.drives, args.out, config, maps_from=args.maps_from)
     bad = sum(len(v) for v in summary["bad_frames"].values())
     print(f"{summary['samples']} samples in {args.out} ({summary['shards_written']} shards written, "
           f"{summary['shards_kept']} kept); {bad} bad frames and {len(summary['skipped_drives'])} drives skipped")
@@ -374,6 +454,10 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
                         "all of it at full brightness)")
     p.add_argument("--feats-dtype", choices=("float16", "float32"), default="float16")
     p.add_argument("--shard-size", type=int, default=256, help="samples per shard (default %(default)s)")
+    p.add_argument("--maps-from", metavar="CACHE",
+                   help="draw only the route maps (with the --map-* options) and take the voxels, labels and "
+                        "localised positions from CACHE, prepared from the same drives with the same other "
+                        "settings: the scans are not read")
     p.add_argument("--no-localise", dest="localise", action="store_false",
                    help="draw route maps at the logged GPS fix instead of the LiDAR-localised position")
     p.set_defaults(func=_prepare_command)
