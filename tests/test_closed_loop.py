@@ -13,7 +13,7 @@ from lidarnav.data.localise import localiser_for  # noqa: E402
 from lidarnav.data.osm import street_count  # noqa: E402
 from lidarnav.data.labels import LabelConfig  # noqa: E402
 from lidarnav.deploy import Runtime  # noqa: E402
-from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Town,  # noqa: E402
+from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Shadow, Town,  # noqa: E402
                                        episode_metrics, run_episode)
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
@@ -294,7 +294,7 @@ def test_a_tour_is_driven_leg_by_leg_as_jobs_of_their_own_with_the_same_records(
     assert len({j.key(THIN) for j, _ in planned} | {job.key(THIN)}) == len(legs) + 1
     whole = commands._Driver(town.osm.parent, THIN).run(job)  # every leg in one job
     split = commands.evaluate([job], THIN, progress=False)["results"]
-    assert [r["junctions"] for r in split] == [r["junctions"] for r in whole]
+    assert [r["junctions"] for r in split] == [r["junctions"] for r in json_safe(whole)]
     assert _without_timing(split) == _without_timing(json_safe(whole))
 
 
@@ -341,3 +341,40 @@ def test_localiser_places_the_car_by_its_scans_where_the_gps_is_metres_off(town,
     errors = np.array(expert.errors)[20:]  # after two seconds to settle
     assert np.median(errors[:, 1]) > 2.0  # the GPS
     assert np.sqrt(np.mean(errors[:, 0] ** 2)) < 0.7  # the ray-cast scans' road surface against the map
+
+
+def test_a_policy_beside_the_expert_is_stepped_on_the_same_frames_and_leaves_the_drive_to_it(town, path):
+    def policy():
+        return PolicyController(Runtime(StandIn(), "evidential", PrepareConfig(labels=LabelConfig(k=5))), "stand-in")
+
+    loop = LoopConfig(faults=None)
+    expert = run_episode(town, path, ExpertReference(), seed=2, config=loop, distance_m=40.0)
+    beside = run_episode(town, path, Shadow(ExpertReference(), policy()), seed=2, config=loop, distance_m=40.0)
+    for name in ("x", "y", "curvature", "offset"):  # the drive is the expert's, to the bit
+        np.testing.assert_array_equal(getattr(beside, name), getattr(expert, name))
+    assert beside.controller == "stand-in (beside the expert)"
+    assert np.isnan(expert.policy).all() and np.isfinite(beside.policy).all() and np.isfinite(beside.variance).all()
+    alone = run_episode(town, path, policy(), seed=2, config=loop, distance_m=10.0)
+    np.testing.assert_array_equal(alone.policy, alone.curvature)  # at the wheel, its command is what is driven
+    assert beside.policy[0] == alone.policy[0]  # the first frame is the same for both
+    assert not np.array_equal(beside.policy[: len(alone.t)], beside.curvature[: len(alone.t)])
+
+
+def test_drive_shadow_jobs_ride_a_checkpoint_beside_the_expert_and_time_its_turn_ins(town):
+    from pathlib import Path
+
+    from lidarnav.eval import commands
+
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "nav_hybrid_acute.pt"
+    tour = Scenario("intersections", "tour", str(town.osm), 0, LoopConfig(faults=None), distance_m=120.0)
+    expert, = commands.drive_jobs([tour], [], [], expert=True)
+    shadow, = commands.drive_jobs([tour], [str(ckpt)], ["none"], expert=False, lead_s=0.3, shadow=True)
+    assert shadow.key(THIN).endswith("| lead 0.3 s | shadow")
+    driver = commands._Driver(town.osm.parent, THIN)
+    (alone, *_), (beside, *_) = driver.run(replace(expert, leg=0)), driver.run(replace(shadow, leg=0))
+    assert beside["shadow"] and beside["controller"] == "nav_hybrid_acute / none (lead 0.3 s) (beside the expert)"
+    assert beside["trace"]["x"] == alone["trace"]["x"] and beside["trace"]["curvature"] == alone["trace"]["curvature"]
+    turns = [j for j in beside["junctions"] if j["maneuver"] != "straight"]
+    assert turns and all(j["turn_in_m"] == a["turn_in_m"] for j, a in zip(beside["junctions"], alone["junctions"]))
+    assert all(math.isfinite(j["turn_in_m"]) and math.isnan(a["policy_turn_in_m"])
+               for j, a in zip(turns, alone["junctions"]))

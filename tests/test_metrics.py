@@ -62,3 +62,29 @@ def test_failure_tags_name_the_length_when_it_is_not_the_default():
     assert failure_tag(FaultConfig(kinds=("blackout",), frames=10)) == "every50m-10f-blackout"
     assert failure_tag(FaultConfig(kinds=("sector", "noise"))) == "every50m-noise+sector"  # a set, in one order
     assert failure_tag(FaultConfig(kinds=("sector", "noise", "frozen", "blackout"))) == "every50m"
+
+
+def test_turn_in_is_where_the_command_first_reaches_the_threshold_into_the_turn():
+    s = np.arange(0.0, 100.0, 0.5)
+    k = np.clip((s - 40.0) * 0.01, 0.0, 0.1)  # turns left from 40 m, reaches 0.05 1/m at 45 m
+    left, right = math.radians(120), -math.radians(120)
+    assert metrics.turn_in(s, k, 55.0, left) == pytest.approx(10.0)
+    assert metrics.turn_in(s, -k, 55.0, right) == pytest.approx(10.0)
+    assert math.isnan(metrics.turn_in(s, k, 55.0, right))  # never into a right turn
+    assert metrics.turn_in(s, k, 40.0, left) == pytest.approx(-5.0)  # past the node
+    assert metrics.turn_in(s, k, 55.0, left, since=50.0) == pytest.approx(5.0)  # not before the previous junction
+    assert metrics.turn_in(s, k, 90.0, left) == pytest.approx(20.0)  # searched from `reach` m before the node
+    assert math.isnan(metrics.turn_in(s, k, 55.0, left, threshold=0.2))
+
+
+def test_turn_in_table_compares_the_policy_beside_the_expert_per_corner():
+    from lidarnav.eval.report import turn_in_table
+
+    def record(policy_m, shadow=True, controller="p (beside the expert)"):
+        corners = [{"node": 4, "maneuver": "left", "success": True, "turn_in_m": 10.0, "policy_turn_in_m": policy_m},
+                   {"node": 5, "maneuver": "straight", "success": True, "turn_in_m": None, "policy_turn_in_m": None}]
+        return {"suite": "intersections", "controller": controller, "shadow": shadow, "junctions": corners}
+
+    table = turn_in_table([record(12.0), record(11.0), record(None), record(3.0, False, "p")])
+    rows = [line for line in table.splitlines() if line.startswith("| p")]
+    assert rows == ["| p (beside the expert) | 4 | left | 3 | 10.0 ± 0.0 | 11.5 ± 0.7 | 1.5 ± 0.7 |"]

@@ -80,6 +80,31 @@ class PolicyController:
         return self.runtime.step(frame.scan, frame.odometry, frame.gps, self.route)
 
 
+class Shadow:
+    """A policy riding beside the driver: `driver` steers; `rider`, a PolicyController, sees the
+    same sensors every frame and its commands are recorded (the episode's `policy` column, its
+    prediction and variance too) but not driven. With the expert at the wheel, the car keeps the
+    expert's line, so the two commands can be compared frame by frame: where a policy turns into a
+    corner against where the expert does (`metrics.turn_in`)."""
+
+    def __init__(self, driver: Controller, rider: PolicyController) -> None:
+        self.driver, self.rider = driver, rider
+        self.label = f"{rider.label} (beside the expert)"
+        self.runtime = rider.runtime  # what run_episode records
+
+    def begin(self, route: RouteMapper, path: LanePath) -> None:
+        self.driver.begin(route, path)
+        self.rider.begin(route, path)
+
+    def reset(self, moved: np.ndarray | None = None) -> None:
+        self.driver.reset(moved)
+        self.rider.reset(moved)
+
+    def control(self, frame: Frame) -> float:
+        self.rider.control(frame)
+        return self.driver.control(frame)
+
+
 class ExpertReference:
     """The reference row: the simulator's expert (pure pursuit on the true pose, exact steering).
 
@@ -167,7 +192,9 @@ class Episode:
     """Per-frame record of one closed-loop run, and its interventions.
 
     Arrays [F]: t, x, y (rear axle, m), s (route position, m), offset (m, left +), heading_error
-    (rad), distance (travelled, m), curvature (command, 1/m), prediction (x_0 of the policy; NaN
+    (rad), distance (travelled, m), curvature (command driven, 1/m), policy (the policy's fused
+    command: the curvature when it steers, its own when it rides beside the driver (Shadow); NaN
+    for the reference), prediction (x_0 of the policy; NaN
     for the reference), variance (of x_0; NaN without one), fusion_age (m: how far back the fused
     predictions were made, `Fused.age_m`; NaN for the reference), latency (controller's s), fault
     (failure kind or ""). interventions: (t, s, x, y) each. wall_s: wall time of the loop.
@@ -182,6 +209,7 @@ class Episode:
     heading_error: np.ndarray
     distance: np.ndarray
     curvature: np.ndarray
+    policy: np.ndarray
     prediction: np.ndarray
     variance: np.ndarray
     fusion_age: np.ndarray
@@ -229,7 +257,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                 path.length - config.speed.max_lookahead)
     t_end = math.inf if duration_s is None else duration_s
     rows: dict[str, list] = {k: [] for k in ("t", "x", "y", "s", "offset", "heading_error", "distance",
-                                             "curvature", "prediction", "variance", "fusion_age", "latency",
+                                             "curvature", "policy", "prediction", "variance", "fusion_age", "latency",
                                              "fault")}
     interventions: list[tuple[float, float, float, float]] = []
     progress = start_s
@@ -266,6 +294,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         for key, value in (("t", state.t), ("x", state.x), ("y", state.y), ("s", progress),
                            ("offset", offset), ("heading_error", heading_error),
                            ("distance", state.distance), ("curvature", kappa),
+                           ("policy", info.control if info else math.nan),
                            ("prediction", info.prediction[0] if info else math.nan),
                            ("variance", info.variance[0] if info else math.nan),
                            ("fusion_age", info.fusion_age_m if info else math.nan),

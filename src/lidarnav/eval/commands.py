@@ -27,8 +27,9 @@ from tqdm import tqdm
 from lidarnav.deploy.fusion import check_window
 from lidarnav.deploy.runtime import Runtime, load_policy
 from lidarnav.eval import metrics
-from lidarnav.eval.closed_loop import Episode, ExpertReference, PolicyController, Town, episode_metrics, run_episode
-from lidarnav.eval.report import lane_table, write_report
+from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
+                                       run_episode)
+from lidarnav.eval.report import lane_table, turn_in_table, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
@@ -43,16 +44,17 @@ JOURNAL_SUFFIX = ".partial.jsonl"
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lidar_hybrid.pt"
 
 
-def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
-    """One episode as JSON-ready data: what ran, its metrics, its outcome per suite, its trace."""
+def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False) -> dict:
+    """One episode as JSON-ready data: what ran, its metrics, its outcome per suite, its trace.
+    `shadow`: the policy rode beside the expert (closed_loop.Shadow)."""
     rec = {
         "suite": sc.suite, "scenario": sc.name, "town": sc.town, "seed": sc.seed,
-        "controller": ep.controller, "fusion": fusion,
+        "controller": ep.controller, "fusion": fusion, "shadow": shadow,
         "failures": failure_tag(sc.loop.faults), "gps_sigma_m": sc.loop.gps_sigma,
         "metrics": episode_metrics(ep), "wall_s": ep.wall_s,
         "interventions": [list(map(float, iv)) for iv in ep.interventions],
         "trace": {k: np.round(getattr(ep, k), 6).tolist()
-                  for k in ("t", "x", "y", "s", "distance", "curvature", "prediction", "variance", "fusion_age",
+                  for k in ("t", "x", "y", "s", "distance", "curvature", "policy", "prediction", "variance", "fusion_age",
                            "offset", "heading_error")}
         | {"fault": [bool(f) for f in ep.fault]},
     }
@@ -65,8 +67,12 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str) -> dict:
         }
     if sc.suite == "intersections":
         ok = metrics.junction_success([j[0] for j in ep.junctions], [iv[1] for iv in ep.interventions])
-        rec["junctions"] = [{"node": int(node), "maneuver": metrics.maneuver_of(turn), "success": bool(k)}
-                            for (_, turn, node), k in zip(ep.junctions, ok)]
+        since = [-math.inf] + [j[0] for j in ep.junctions[:-1]]
+        rec["junctions"] = [{"node": int(node), "maneuver": metrics.maneuver_of(turn), "success": bool(k),
+                             # metres before the node at which the driven and the policy's command turn in
+                             "turn_in_m": metrics.turn_in(ep.s, ep.curvature, js, turn, before),
+                             "policy_turn_in_m": metrics.turn_in(ep.s, ep.policy, js, turn, before)}
+                            for (js, turn, node), k, before in zip(ep.junctions, ok, since)]
     return rec
 
 
@@ -78,6 +84,7 @@ class Job:
     scenario: Scenario
     checkpoint: str | None
     fusion: str = "n/a"
+    shadow: bool = False  # the policy rides beside the expert, who steers (closed_loop.Shadow)
     show_route: bool = True
     skip_repeated: bool = False  # Runtime's skip_repeated
     lead_s: float = 0.0  # Runtime's lead_s
@@ -100,18 +107,20 @@ class Job:
                 f" | route={self.show_route}" + (" | skip_repeated" if self.skip_repeated else "")
                 + (f" | lead {self.lead_s:g} s" if self.lead_s else "")
                 + (f" | window {self.fusion_window_s:g} s" if self.fusion_window_s is not None else "")
-                + ("" if self.localise is None else f" | localise={self.localise}") + leg)
+                + ("" if self.localise is None else f" | localise={self.localise}")
+                + (" | shadow" if self.shadow else "") + leg)
 
 
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
                expert: bool, without_route: bool = False, skip_repeated: bool = False,
                lead_s: float = 0.0, expert_timing: float = 0.0, localise: bool | None = None,
-               fusion_window_s: float | None = None) -> list[Job]:
+               fusion_window_s: float | None = None, shadow: bool = False) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
     without_route: also drive each map-taking checkpoint with the route left off its map;
     skip_repeated, lead_s, localise, fusion_window_s: the policies' runtimes' settings (Runtime); expert_timing: the
-    expert's timing error (ExpertReference's timing_sigma).
+    expert's timing error (ExpertReference's timing_sigma); shadow: each policy rides beside the
+    expert instead of steering (closed_loop.Shadow).
     """
     check_window(fusion_window_s)  # refused before any worker starts
     controllers = []
@@ -122,7 +131,7 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
             controllers += [dict(checkpoint=str(ckpt), fusion=fusion, show_route=show, skip_repeated=skip_repeated,
-                                 lead_s=lead_s, localise=localise, fusion_window_s=fusion_window_s)
+                                 lead_s=lead_s, localise=localise, fusion_window_s=fusion_window_s, shadow=shadow)
                             for show in routes]
     if expert:
         controllers.append(dict(checkpoint=None, timing_sigma=expert_timing))
@@ -151,7 +160,8 @@ class _Driver:
                  f"{'' if job.localise is None else (' (map by LiDAR)' if job.localise else ' (map by GPS)')}")
         runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated,
                           lead_s=job.lead_s, localise=job.localise, fusion_window_s=job.fusion_window_s)
-        return PolicyController(runtime, label)
+        policy = PolicyController(runtime, label)
+        return Shadow(ExpertReference(), policy) if job.shadow else policy
 
     def run(self, job: Job) -> list[dict]:
         sc = job.scenario
@@ -160,7 +170,7 @@ class _Driver:
         town = self.towns[sc.town]
         legs = sc.plan(town.network.graph())
         return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
-                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion)
+                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow)
                 for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]
 
 
@@ -279,7 +289,8 @@ def _drive(args: argparse.Namespace) -> int:
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
     jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert or args.expert_timing_error > 0,
                       args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error,
-                      {"trained": None, "gps": False, "lidar": True}[args.map_position], args.fusion_window)
+                      {"trained": None, "gps": False, "lidar": True}[args.map_position], args.fusion_window,
+                      args.shadow)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
     if args.json:
@@ -289,6 +300,8 @@ def _drive(args: argparse.Namespace) -> int:
         print(f"report: {write_report(data, args.report)}")
     if any(r["suite"] == "lane" for r in data["results"]):
         print(lane_table(data["results"]))
+    if args.shadow:
+        print(turn_in_table(data["results"]))
     print(throughput_line(data))
     return 0
 
@@ -335,6 +348,10 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
                         "wandering error): how precisely turns must be placed (implies --expert)")
     p.add_argument("--without-route", action="store_true",
                    help="also drive each navigation (map) checkpoint with no route on its map")
+    p.add_argument("--shadow", action="store_true",
+                   help="the expert steers and each checkpoint rides beside it on the same sensors, its commands "
+                        "recorded: the intersection suite then lists where each policy turns into a corner "
+                        "against the expert")
     p.add_argument("--skip-repeated-scans", action="store_true",
                    help="give a scan identical to the previous one (a stalled driver) no weight in evidential "
                         "fusion (not the paper's)")

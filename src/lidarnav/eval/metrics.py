@@ -19,6 +19,7 @@ STABLE_HOLD = 2.0  # s the stable state must last
 RECOVERY_WITHIN = 10.0  # s to become stable
 JUNCTION_REACH = 20.0  # m before and after a junction that belong to its passage
 TURN_ANGLE = math.radians(30.0)  # a junction passage turning more than this is a left or right
+TURN_IN_CURVATURE = 0.05  # 1/m into a turn's direction: the steering has turned in
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
@@ -95,6 +96,18 @@ def recovery_success(t: np.ndarray, offset: np.ndarray, heading_error: np.ndarra
 def maneuver_of(turn: float, turn_angle: float = TURN_ANGLE) -> str:
     """The maneuver of a junction passage turning by `turn` rad (left positive)."""
     return "left" if turn > turn_angle else "right" if turn < -turn_angle else "straight"
+
+
+def turn_in(s: np.ndarray, curvature: np.ndarray, junction_s: float, turn: float, since: float = -math.inf,
+            threshold: float = TURN_IN_CURVATURE, reach: float = JUNCTION_REACH) -> float:
+    """Metres before the junction (route position `junction_s`, turning by `turn` rad, left +) at
+    which the curvature first reaches `threshold` into the turn, searched from `reach` m before it
+    (or from `since`, the previous junction) to `reach` m after; negative past the node, NaN when
+    it never does."""
+    s, k = np.asarray(s, dtype=float), np.asarray(curvature, dtype=float)
+    inside = (s >= max(junction_s - reach, since)) & (s <= junction_s + reach) & (math.copysign(1.0, turn) * k >= threshold)
+    hits = np.flatnonzero(inside)
+    return float(junction_s - s[hits[0]]) if hits.size else math.nan
 
 
 def junction_success(junction_s: Sequence[float], intervention_s: Sequence[float],

@@ -180,6 +180,24 @@ def plot_recovery(records: list[dict], out: Path) -> Path:
     return save_figure(fig, out)
 
 
+def turn_in_table(results: list[dict]) -> str:
+    """Where the policies riding beside the expert (`lidarnav drive --shadow`) turn into each
+    corner against the expert: metres before the node at which the command first reaches
+    metrics.TURN_IN_CURVATURE into the turn, per node and maneuver; spread over seeds."""
+    rows = []
+    for (ctrl,), group in sorted(_groups([r for r in results if r.get("shadow")], "intersections", ("controller",)).items()):
+        corners: dict[tuple, list[dict]] = defaultdict(list)
+        for j in (j for r in group for j in r["junctions"] if j["maneuver"] != "straight"):
+            corners[j["node"], j["maneuver"]].append(j)
+        for (node, maneuver), js in sorted(corners.items()):
+            pairs = [(j["turn_in_m"], j["policy_turn_in_m"]) for j in js]
+            early = [p - e for e, p in pairs if e is not None and p is not None]
+            rows.append([ctrl, str(node), maneuver, str(len(js)), _fmt([e for e, _ in pairs], 1),
+                         _fmt([p for _, p in pairs], 1), _fmt(early, 1)])
+    return ("Turn-ins beside the expert (m before the node; early: the policy's minus the expert's):\n\n"
+            + _table(["controller", "node", "maneuver", "passages", "expert", "policy", "early"], rows))
+
+
 def write_report(data: dict, out: str | os.PathLike) -> Path:
     """Write README.md and the plots for drive results into folder `out`; returns the markdown path."""
     out = Path(out)
@@ -199,6 +217,8 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
             parts += [f"![recovery of {ctrl[0]}]({name})", ""]
     if "intersections" in suites:
         parts += ["## Intersections", "", intersection_tables(results), ""]
+        if any(r.get("shadow") for r in results):
+            parts += [turn_in_table(results), ""]
     sim = sum(r["metrics"]["duration_s"] for r in results)
     wall = sum(r["wall_s"] for r in results)
     parts += [f"Closed-loop speed: {sim:.0f} simulated s in {wall:.0f} wall s "
