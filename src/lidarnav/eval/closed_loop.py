@@ -85,7 +85,8 @@ class Shadow:
     same sensors every frame and its commands are recorded (the episode's `policy` column, its
     prediction and variance too) but not driven. With the expert at the wheel, the car keeps the
     expert's line, so the two commands can be compared frame by frame: where a policy turns into a
-    corner against where the expert does (`metrics.turn_in`)."""
+    corner against where the expert does (`metrics.turn_in`). The label names the driver as the
+    expert, whom `lidarnav drive --shadow` puts at the wheel."""
 
     def __init__(self, driver: Controller, rider: PolicyController) -> None:
         self.driver, self.rider = driver, rider

@@ -68,10 +68,14 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False)
     if sc.suite == "intersections":
         ok = metrics.junction_success([j[0] for j in ep.junctions], [iv[1] for iv in ep.interventions])
         since = [-math.inf] + [j[0] for j in ep.junctions[:-1]]
+
+        def turn_in(command: np.ndarray, js: float, turn: float, before: float) -> float | None:
+            """Metres before the node at which `command` turns in; None for a straight passage."""
+            return None if metrics.maneuver_of(turn) == "straight" else metrics.turn_in(ep.s, command, js, turn, before)
+
         rec["junctions"] = [{"node": int(node), "maneuver": metrics.maneuver_of(turn), "success": bool(k),
-                             # metres before the node at which the driven and the policy's command turn in
-                             "turn_in_m": metrics.turn_in(ep.s, ep.curvature, js, turn, before),
-                             "policy_turn_in_m": metrics.turn_in(ep.s, ep.policy, js, turn, before)}
+                             "turn_in_m": turn_in(ep.curvature, js, turn, before),
+                             "policy_turn_in_m": turn_in(ep.policy, js, turn, before)}
                             for (js, turn, node), k, before in zip(ep.junctions, ok, since)]
     return rec
 
