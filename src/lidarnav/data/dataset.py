@@ -301,14 +301,15 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
                     arrays = _build_shard(drive, plan, rows, config, bar)
                     in_shard = set(plan[0].frames[rows].tolist())
                     _save_shard(shard, arrays, {i: why for i, why in drive.bad_frames.items() if i in in_shard})
+                    summary["samples"] += len(arrays["frame"])
                 else:
                     arrays = _redrawn_shard(source / SHARDS / name, drive, plan)
                     linked = [f for f in sorted((source / SHARDS / name).iterdir()) if f.name != "map.npy"]
                     _save_shard(shard, arrays, linked=linked)
                     bad.update({int(i): why for i, why in json.loads((shard / "bad_frames.json").read_text()).items()})
+                    summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))  # the linked source's
                     bar.update(len(rows))
                 summary["shards_written"] += 1
-                summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))
             if bad:
                 summary["bad_frames"][drive.name] = dict(sorted(bad.items()))
     return summary

@@ -164,8 +164,8 @@ class _Driver:
                  f"{'' if job.localise is None else (' (map by LiDAR)' if job.localise else ' (map by GPS)')}")
         runtime = Runtime(policy, job.fusion, prepare, show_route=job.show_route, skip_repeated=job.skip_repeated,
                           lead_s=job.lead_s, localise=job.localise, fusion_window_s=job.fusion_window_s)
-        policy = PolicyController(runtime, label)
-        return Shadow(ExpertReference(), policy) if job.shadow else policy
+        controller = PolicyController(runtime, label)
+        return Shadow(ExpertReference(), controller) if job.shadow else controller
 
     def run(self, job: Job) -> list[dict]:
         sc = job.scenario
