@@ -217,6 +217,26 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
         config.with_overrides(["map_shift_m=-1"])
 
 
+def test_map_coords_fine_tune_from_a_map_policy_without_them_starts_as_the_same_function(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=1"])
+    Trainer(config, [train], [val], tmp_path / "base", progress=False).fit()
+    base, _ = load_policy(tmp_path / "base" / BEST_FILE)
+    widened = Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "map_coords=true"]),
+                      [train], [val], tmp_path / "coords", progress=False)
+    policy = widened.policy.eval()
+    assert policy.config.map_coords and policy.map_encoder.convs[0].in_channels == 4
+    batch = collate([widened.val_set[i] for i in range(4)])
+    lidar, image = batch["lidar"], batch["map"]
+    with torch.no_grad():
+        before, after = base(lidar, image), policy(lidar, image)
+        assert torch.allclose(before.x, after.x, atol=1e-6) and torch.allclose(before.nig.nu, after.nig.nu, atol=1e-6)
+        policy.map_encoder.convs[0].weight[:, 2:] += 0.5  # the coordinate channels do reach the output
+        assert not torch.allclose(policy(lidar, image).x, before.x, atol=1e-6)
+    with pytest.raises(ValueError, match="map_coords needs a policy with a map"):
+        Trainer(config.with_overrides(["map=false", "map_coords=true"]), [train], [val], tmp_path / "x", progress=False)
+
+
 def test_turn_share_oversamples_turn_frames(caches, tmp_path):
     train, _ = caches
     turned = tmp_path / "turned"

@@ -5,6 +5,10 @@ centre, heading up), as the sample cache's `collate` gives it. Four stride-2 3x3
 image each time; the last feature map is pooled to a fixed 4 x 4 grid and flattened, so where a
 road or the route lies (ahead, left, right) survives into the features: a global pool would keep
 only how much road there is. Any image of at least 16 px a side works.
+
+With `coords` the first conv also reads two channels of the pixels' own coordinates (x and y in
+[-1, 1], CoordConv: Liu et al., NeurIPS 2018), so that how far ahead a corner lies is an input
+the convolutions can pass on directly rather than infer from where the padding is.
 """
 
 from __future__ import annotations
@@ -20,10 +24,11 @@ GRID = 4  # cells a side of the pooled feature map
 class MapEncoder(nn.Module):
     """Route image [B, in_channels, H, W] -> features [B, out_channels]."""
 
-    def __init__(self, in_channels: int = 2, widths: Sequence[int] = (16, 32, 32, 32), out_channels: int = 64):
+    def __init__(self, in_channels: int = 2, widths: Sequence[int] = (16, 32, 32, 32), out_channels: int = 64,
+                 coords: bool = False):
         super().__init__()
         layers: list[nn.Module] = []
-        cin = in_channels
+        cin = in_channels + (2 if coords else 0)
         for width in widths:
             layers += [nn.Conv2d(cin, width, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
             cin = width
@@ -32,6 +37,7 @@ class MapEncoder(nn.Module):
         self.fc = nn.Sequential(nn.Linear(cin * GRID * GRID, out_channels), nn.ReLU(inplace=True))
         self.in_channels = in_channels
         self.out_channels = out_channels
+        self.coords = coords
         self.min_size = 2 ** len(widths)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -39,4 +45,19 @@ class MapEncoder(nn.Module):
             raise ValueError(f"route map must be [B, {self.in_channels}, H, W], got {tuple(image.shape)}")
         if min(image.shape[2:]) < max(self.min_size, GRID):
             raise ValueError(f"route map of {tuple(image.shape[2:])} px is too small; need >= {max(self.min_size, GRID)} a side")
+        if self.coords:
+            b, _, h, w = image.shape
+            y, x = torch.meshgrid(torch.linspace(-1, 1, h, dtype=image.dtype, device=image.device),
+                                  torch.linspace(-1, 1, w, dtype=image.dtype, device=image.device), indexing="ij")
+            image = torch.cat([image, torch.stack([x, y]).expand(b, 2, h, w)], 1)
         return self.fc(self.pool(self.convs(image)).flatten(1))
+
+    def widen_for_coords(self, state: dict, prefix: str = "") -> dict:
+        """`state` (a state dict of this encoder without coords, keys under `prefix`) with the first
+        conv given zero weights for the coordinate channels: the same function as before, which
+        training can then learn to use."""
+        key = prefix + "convs.0.weight"
+        weight = state[key]
+        if not self.coords or weight.shape[1] != self.in_channels:
+            raise ValueError(f"{key} of {tuple(weight.shape)} is not a coordinate-free first conv of this encoder")
+        return {**state, key: torch.cat([weight, weight.new_zeros(weight.shape[0], 2, *weight.shape[2:])], 1)}

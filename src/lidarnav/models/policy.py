@@ -39,7 +39,8 @@ class PolicyConfig(PlainConfig):
 
     `in_channels` are the per-voxel features (mean x y z reflectance: 4); `map_channels` those of
     the route image (roads, route: 2); `hidden` the fully connected widths of the head;
-    `max_points` > 0 caps the points of each scan PointNet reads (see `PointNetEncoder`).
+    `max_points` > 0 caps the points of each scan PointNet reads (see `PointNetEncoder`);
+    `map_coords` gives the map encoder its pixels' coordinates as two more channels (see `MapEncoder`).
     """
 
     backbone: BackboneKind = "fastlidarnet"
@@ -51,6 +52,7 @@ class PolicyConfig(PlainConfig):
     map_channels: int = 2
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
+    map_coords: bool = False
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -62,6 +64,8 @@ class PolicyConfig(PlainConfig):
         if self.max_points and self.backbone != "pointnet" or self.max_points < 0:
             raise ValueError(f"max_points (>= 0) applies to the pointnet backbone only, got {self.max_points} "
                              f"for {self.backbone!r}")
+        if self.map_coords and not self.map:
+            raise ValueError("map_coords needs a policy with a map (map=True)")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
 
 
@@ -73,7 +77,7 @@ class Policy(nn.Module):
         self.config = config
         options = {"max_points": config.max_points} if config.max_points else {}
         self.encoder = BACKBONES[config.backbone](in_channels=config.in_channels, **options)
-        self.map_encoder = MapEncoder(config.map_channels) if config.map else None
+        self.map_encoder = MapEncoder(config.map_channels, coords=config.map_coords) if config.map else None
         features = self.encoder.out_channels + (self.map_encoder.out_channels if self.map_encoder else 0)
         self.head = ControlHead(features, config.k, config.head, config.hidden)
 

@@ -10,6 +10,7 @@ here. Every variant of the paper is a field:
     map_shift_m=0 map_yaw_deg=0.5 (map noise on top of the drives' own GPS error)
     init=CKPT (start from a trained policy)
     max_points=2048 (PointNet reads at most that many points of a scan; 0: all)
+    map_coords=true (the map encoder also reads its pixels' coordinates; not the paper's)
 
 `with_overrides(["lr=1e-3", "epochs=5"])` reads `key=value` pairs (values as JSON, else as
 strings; tuples as JSON lists or comma lists). `lidarnav train --config cpu --print-config`
@@ -63,6 +64,7 @@ class TrainConfig(PlainConfig):
     head: str = "hybrid"
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
+    map_coords: bool = False
     # the samples
     voxel_size: float = 0.2
     maneuvers: tuple[str, ...] = ()

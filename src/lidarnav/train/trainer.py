@@ -26,6 +26,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -199,7 +200,7 @@ def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
     """The policy a run trains: the config's kind, K and spacing of the cache's labels."""
     return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
                         spacing=prepare.labels.spacing, hidden=config.hidden,
-                        max_points=config.max_points)
+                        max_points=config.max_points, map_coords=config.map_coords)
 
 
 # ---------------------------------------------------------------------------- the trainer
@@ -255,12 +256,17 @@ class Trainer:
                         self.out / RESUME_FILE)
 
     def _start_from(self, path: str) -> None:
-        """Load a trained policy's weights (config.init); its policy must be this run's."""
+        """Load a trained policy's weights (config.init); its policy must be this run's, or the same
+        without the map encoder's coordinate channels, which then start with zero weights."""
         record = read_checkpoint(path)
-        if PolicyConfig.from_dict(record["policy_config"]) != self.policy.config:
+        init, state = PolicyConfig.from_dict(record["policy_config"]), record["state_dict"]
+        widen = self.policy.config.map_coords and not init.map_coords
+        if widen and replace(init, map_coords=True) == self.policy.config:
+            state = self.policy.map_encoder.widen_for_coords(state, "map_encoder.")
+        elif init != self.policy.config:
             raise ValueError(f"init checkpoint {path} holds another policy ({record['policy_config']}) "
                              f"than this run trains ({self.policy.config.to_dict()})")
-        self.policy.load_state_dict(record["state_dict"])
+        self.policy.load_state_dict(state)
 
     def _resume(self) -> None:
         path = self.out / RESUME_FILE
