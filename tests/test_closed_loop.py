@@ -378,3 +378,7 @@ def test_drive_shadow_jobs_ride_a_checkpoint_beside_the_expert_and_time_its_turn
     assert turns and all(j["turn_in_m"] == a["turn_in_m"] for j, a in zip(beside["junctions"], alone["junctions"]))
     assert all(math.isfinite(j["turn_in_m"]) and math.isnan(a["policy_turn_in_m"])
                for j, a in zip(turns, alone["junctions"]))
+    # the degrees turned over each passage: the expert's the same in both, the policy's its own
+    assert all(j["turned_deg"] == a["turned_deg"] and math.isnan(a["policy_turned_deg"])
+               and math.isfinite(j["policy_turned_deg"]) for j, a in zip(beside["junctions"], alone["junctions"]))
+    assert all(abs(j["turned_deg"]) > 30 for j in turns)

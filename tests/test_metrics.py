@@ -77,14 +77,36 @@ def test_turn_in_is_where_the_command_first_reaches_the_threshold_into_the_turn(
     assert math.isnan(metrics.turn_in(s, k, 55.0, left, threshold=0.2))
 
 
+def test_turned_is_the_heading_an_arc_turns_through():
+    s = np.arange(0.0, 100.0, 0.5)
+    k = np.where((s >= 40.0) & (s <= 60.0), 0.1, 0.0)  # a 10 m radius arc over 20 m: 2 rad
+    assert metrics.turned(s, k, 30.0, 70.0) == pytest.approx(2.0 + 2 * 0.5 * 0.5 * 0.1)  # + the steps' half-sample ramps
+    assert metrics.turned(s, k, 45.0, 55.0) == pytest.approx(1.0)  # inside the arc: exact
+    assert metrics.turned(s, -k, 45.0, 55.0) == pytest.approx(-1.0)  # right is negative
+    radius, arc = 7.0, math.radians(146)  # node 11's right turn at a constant radius, sampled unevenly
+    t = np.sort(np.random.default_rng(0).uniform(0.0, radius * arc, 400))
+    assert metrics.turned(t, np.full_like(t, -1 / radius), t[0], t[-1]) == pytest.approx(-(t[-1] - t[0]) / radius)
+    assert math.isnan(metrics.turned(s, k, 10.2, 10.4))  # no two samples
+    assert math.isnan(metrics.turned(s, np.full_like(s, np.nan), 0.0, 50.0))  # the reference has no policy
+
+
 def test_turn_in_table_compares_the_policy_beside_the_expert_per_corner():
     from lidarnav.eval.report import turn_in_table
 
-    def record(policy_m, shadow=True, controller="p (beside the expert)"):
-        corners = [{"node": 4, "maneuver": "left", "success": True, "turn_in_m": 10.0, "policy_turn_in_m": policy_m},
-                   {"node": 5, "maneuver": "straight", "success": True, "turn_in_m": None, "policy_turn_in_m": None}]
+    def record(policy_m, policy_deg, shadow=True, controller="p (beside the expert)"):
+        corners = [{"node": 4, "maneuver": "left", "success": True, "turn_in_m": 10.0, "policy_turn_in_m": policy_m,
+                    "turned_deg": 120.0, "policy_turned_deg": policy_deg},
+                   {"node": 9, "maneuver": "right", "success": True, "turn_in_m": 8.0, "policy_turn_in_m": 8.0,
+                    "turned_deg": -110.0, "policy_turned_deg": -100.0},
+                   {"node": 5, "maneuver": "straight", "success": True, "turn_in_m": None, "policy_turn_in_m": None,
+                    "turned_deg": 1.0, "policy_turned_deg": 2.0}]
         return {"suite": "intersections", "controller": controller, "shadow": shadow, "junctions": corners}
 
-    table = turn_in_table([record(12.0), record(11.0), record(None), record(3.0, False, "p")])
+    table = turn_in_table([record(12.0, 126.0), record(11.0, 124.0), record(None, 122.0),
+                           record(3.0, 0.0, False, "p")])
     rows = [line for line in table.splitlines() if line.startswith("| p")]
-    assert rows == ["| p (beside the expert) | 4 | left | 3 | 10.0 ± 0.0 | 11.5 ± 0.7 | 1.5 ± 0.7 |"]
+    assert rows == ["| p (beside the expert) | 4 | left | 3 | 10.0 ± 0.0 | 11.5 ± 0.7 | 1.5 ± 0.7 | 4.0 ± 2.0 |",
+                    "| p (beside the expert) | 9 | right | 3 | 8.0 ± 0.0 | 8.0 ± 0.0 | 0.0 ± 0.0 | -10.0 ± 0.0 |"]
+    old = record(12.0, 126.0)  # drives recorded before the passages' turned degrees
+    old["junctions"] = [{k: v for k, v in j.items() if "turned" not in k} for j in old["junctions"]]
+    assert turn_in_table([old]).splitlines()[-2].endswith("| 2.0 ± 0.0 | n/a |")

@@ -68,15 +68,24 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False)
     if sc.suite == "intersections":
         ok = metrics.junction_success([j[0] for j in ep.junctions], [iv[1] for iv in ep.interventions])
         since = [-math.inf] + [j[0] for j in ep.junctions[:-1]]
+        until = [j[0] for j in ep.junctions[1:]] + [math.inf]
 
         def turn_in(command: np.ndarray, js: float, turn: float, before: float) -> float | None:
             """Metres before the node at which `command` turns in; None for a straight passage."""
             return None if metrics.maneuver_of(turn) == "straight" else metrics.turn_in(ep.s, command, js, turn, before)
 
+        def turned_deg(command: np.ndarray, js: float, before: float, after: float) -> float:
+            """The heading `command` turns through over the passage (deg, left +), which ends at
+            the junctions before and after it."""
+            reach = metrics.JUNCTION_REACH
+            return math.degrees(metrics.turned(ep.s, command, max(js - reach, before), min(js + reach, after)))
+
         rec["junctions"] = [{"node": int(node), "maneuver": metrics.maneuver_of(turn), "success": bool(k),
                              "turn_in_m": turn_in(ep.curvature, js, turn, before),
-                             "policy_turn_in_m": turn_in(ep.policy, js, turn, before)}
-                            for (js, turn, node), k, before in zip(ep.junctions, ok, since)]
+                             "policy_turn_in_m": turn_in(ep.policy, js, turn, before),
+                             "turned_deg": turned_deg(ep.curvature, js, before, after),
+                             "policy_turned_deg": turned_deg(ep.policy, js, before, after)}
+                            for (js, turn, node), k, before, after in zip(ep.junctions, ok, since, until)]
     return rec
 
 

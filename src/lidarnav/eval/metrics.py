@@ -110,6 +110,15 @@ def turn_in(s: np.ndarray, curvature: np.ndarray, junction_s: float, turn: float
     return float(junction_s - s[hits[0]]) if hits.size else math.nan
 
 
+def turned(s: np.ndarray, curvature: np.ndarray, start: float, end: float) -> float:
+    """The heading (rad, left +) that `curvature` (1/m, at route positions `s`) turns through
+    between route positions `start` and `end`: its integral over distance (trapezoid rule over
+    the samples in between); NaN where fewer than two samples lie there or any is NaN."""
+    s, k = np.asarray(s, dtype=float), np.asarray(curvature, dtype=float)
+    inside = (s >= start) & (s <= end)
+    return float(np.trapezoid(k[inside], s[inside])) if inside.sum() >= 2 else math.nan
+
+
 def junction_success(junction_s: Sequence[float], intervention_s: Sequence[float],
                      reach: float = JUNCTION_REACH) -> np.ndarray:
     """Per junction passage (route position s, m): no intervention within `reach` m of it."""

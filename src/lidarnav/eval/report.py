@@ -181,9 +181,11 @@ def plot_recovery(records: list[dict], out: Path) -> Path:
 
 
 def turn_in_table(results: list[dict]) -> str:
-    """Where the policies riding beside the expert (`lidarnav drive --shadow`) turn into each
-    corner against the expert: metres before the node at which the command first reaches
-    metrics.TURN_IN_CURVATURE into the turn, per node and maneuver; spread over seeds."""
+    """How the policies riding beside the expert (`lidarnav drive --shadow`) turn into each corner
+    against the expert, per node and maneuver, spread over seeds: the metres before the node at
+    which the command first reaches metrics.TURN_IN_CURVATURE into the turn, and the degrees its
+    commands turn through over the passage beyond the expert's (into the turn: positive turns
+    tighter, negative wider; a wide turn drifts the car to the outside)."""
     rows = []
     for (ctrl,), group in sorted(_groups([r for r in results if r.get("shadow")], "intersections", ("controller",)).items()):
         corners: dict[tuple, list[dict]] = defaultdict(list)
@@ -192,10 +194,13 @@ def turn_in_table(results: list[dict]) -> str:
         for (node, maneuver), js in sorted(corners.items()):
             pairs = [(j["turn_in_m"], j["policy_turn_in_m"]) for j in js]
             early = [p - e for e, p in pairs if e is not None and p is not None]
+            into = 1.0 if maneuver == "left" else -1.0
+            tighter = [into * (j["policy_turned_deg"] - j["turned_deg"]) for j in js if "turned_deg" in j]
             rows.append([ctrl, str(node), maneuver, str(len(js)), _fmt([e for e, _ in pairs], 1),
-                         _fmt([p for _, p in pairs], 1), _fmt(early, 1)])
-    return ("Turn-ins beside the expert (m before the node; early: the policy's minus the expert's):\n\n"
-            + _table(["controller", "node", "maneuver", "passages", "expert", "policy", "early"], rows))
+                         _fmt([p for _, p in pairs], 1), _fmt(early, 1), _fmt(tighter, 1)])
+    return ("Turn-ins beside the expert (m before the node; early: the policy's minus the expert's; "
+            "tighter: the degrees the policy's commands turn through over the passage beyond the expert's):\n\n"
+            + _table(["controller", "node", "maneuver", "passages", "expert", "policy", "early", "tighter (deg)"], rows))
 
 
 def write_report(data: dict, out: str | os.PathLike) -> Path:
