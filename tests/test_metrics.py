@@ -110,3 +110,24 @@ def test_turn_in_table_compares_the_policy_beside_the_expert_per_corner():
     old = record(12.0, 126.0)  # drives recorded before the passages' turned degrees
     old["junctions"] = [{k: v for k, v in j.items() if "turned" not in k} for j in old["junctions"]]
     assert turn_in_table([old]).splitlines()[-2].endswith("| 2.0 ± 0.0 | n/a |")
+
+
+def test_suite_tables_print_every_suite_driven_and_the_turn_ins_of_shadow_runs():
+    from lidarnav.eval.report import suite_tables
+
+    corner = {"node": 4, "maneuver": "left", "success": False, "turn_in_m": 10.0, "policy_turn_in_m": 12.0,
+              "turned_deg": 120.0, "policy_turned_deg": 126.0}
+    tour = {"suite": "intersections", "controller": "p", "shadow": False, "junctions": [corner]}
+    only = suite_tables([tour])
+    assert "Success per maneuver" in only and "| p | 0.00 (1) | 0.00 (1) |" in only
+    assert "Success per node" in only and "tighter (deg)" not in only
+    assert "tighter (deg)" in suite_tables([tour, dict(tour, controller="p (beside the expert)", shadow=True)])
+
+
+def test_checkpoints_of_the_same_file_name_get_names_that_tell_them_apart():
+    from lidarnav.eval.commands import checkpoint_names
+
+    assert checkpoint_names(["runs/a/best.pt", "runs/b/best.pt", "checkpoints/nav.pt"]) == ["a/best", "b/best", "nav"]
+    assert checkpoint_names(["x/runs/best.pt", "y/runs/best.pt"]) == ["x/runs/best", "y/runs/best"]
+    assert checkpoint_names(["best.pt", "a/best.pt"]) == ["best", "a/best"]
+    assert checkpoint_names(["a/best.pt", "a/best.pt"]) == ["best", "best"]  # the same file twice

@@ -29,7 +29,7 @@ from lidarnav.deploy.runtime import Runtime, load_policy
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
                                        run_episode)
-from lidarnav.eval.report import lane_table, turn_in_table, write_report
+from lidarnav.eval.report import suite_tables, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
@@ -97,6 +97,7 @@ class Job:
     scenario: Scenario
     checkpoint: str | None
     fusion: str = "n/a"
+    name: str | None = None  # the checkpoint's name in the tables (default: its file's stem)
     shadow: bool = False  # the policy rides beside the expert, who steers (closed_loop.Shadow)
     show_route: bool = True
     skip_repeated: bool = False  # Runtime's skip_repeated
@@ -124,6 +125,19 @@ class Job:
                 + (" | shadow" if self.shadow else "") + leg)
 
 
+def checkpoint_names(paths: Sequence[str]) -> list[str]:
+    """Each checkpoint's name in the tables: its file's stem, and where several files share a stem
+    (runs/a/best.pt, runs/b/best.pt) as many of its folders as tell them apart (a/best, b/best)."""
+    parts = [Path(p).with_suffix("").parts for p in paths]
+    names = []
+    for mine in parts:
+        depth = 1
+        while depth < len(mine) and sum(other[-depth:] == mine[-depth:] for other in parts) > parts.count(mine):
+            depth += 1
+        names.append("/".join(mine[-depth:]))
+    return names
+
+
 def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusions: Sequence[str],
                expert: bool, without_route: bool = False, skip_repeated: bool = False,
                lead_s: float = 0.0, expert_timing: float = 0.0, localise: bool | None = None,
@@ -137,13 +151,13 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
     """
     check_window(fusion_window_s)  # refused before any worker starts
     controllers = []
-    for ckpt in checkpoints:
+    for ckpt, name in zip(checkpoints, checkpoint_names(checkpoints)):
         policy, _ = load_policy(ckpt)
         routes = (True, False) if without_route and policy.uses_map else (True,)
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [dict(checkpoint=str(ckpt), fusion=fusion, show_route=show, skip_repeated=skip_repeated,
+            controllers += [dict(checkpoint=str(ckpt), name=name, fusion=fusion, show_route=show, skip_repeated=skip_repeated,
                                  lead_s=lead_s, localise=localise, fusion_window_s=fusion_window_s, shadow=shadow)
                             for show in routes]
     if expert:
@@ -167,7 +181,7 @@ class _Driver:
         if job.checkpoint not in self.policies:
             self.policies[job.checkpoint] = load_policy(job.checkpoint)
         policy, prepare = self.policies[job.checkpoint]
-        label = (f"{Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
+        label = (f"{job.name or Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
                  f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}"
                  f"{'' if job.fusion_window_s is None else f' (window {job.fusion_window_s:g} s)'}"
                  f"{'' if job.localise is None else (' (map by LiDAR)' if job.localise else ' (map by GPS)')}")
@@ -311,10 +325,7 @@ def _drive(args: argparse.Namespace) -> int:
         journal.unlink(missing_ok=True)
     if args.report:
         print(f"report: {write_report(data, args.report)}")
-    if any(r["suite"] == "lane" for r in data["results"]):
-        print(lane_table(data["results"]))
-    if args.shadow:
-        print(turn_in_table(data["results"]))
+    print(suite_tables(data["results"]))
     print(throughput_line(data))
     return 0
 
@@ -343,7 +354,7 @@ def _demo(args: argparse.Namespace) -> int:
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
     data["note"] = note + (f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR blackout (no returns) of "
                            f"{DEMO_FAILURES.frames} frames every {DEMO_FAILURES.every_m:g} m.")
-    print(lane_table(data["results"]))
+    print(suite_tables(data["results"]))
     print(throughput_line(data))
     write_json(Path(args.out) / "results.json", json_safe(data), indent=None)
     print(f"report: {write_report(data, args.out)}")

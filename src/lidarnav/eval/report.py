@@ -203,6 +203,17 @@ def turn_in_table(results: list[dict]) -> str:
             + _table(["controller", "node", "maneuver", "passages", "expert", "policy", "early", "tighter (deg)"], rows))
 
 
+def suite_tables(results: list[dict]) -> str:
+    """The tables of every suite in the results (and the turn-in table of shadow runs), as the
+    drive command prints them."""
+    suites = {r["suite"] for r in results}
+    tables = [table(results) for suite, table in (("lane", lane_table), ("recovery", recovery_table),
+                                                  ("intersections", intersection_tables)) if suite in suites]
+    if any(r.get("shadow") for r in results):
+        tables.append(turn_in_table(results))
+    return "\n\n".join(tables)
+
+
 def write_report(data: dict, out: str | os.PathLike) -> Path:
     """Write README.md and the plots for drive results into folder `out`; returns the markdown path."""
     out = Path(out)
