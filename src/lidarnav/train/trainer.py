@@ -21,6 +21,9 @@ All files are written atomically. Both checkpoints read back with `lidarnav.mode
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
+import functools
 import json
 import math
 import os
@@ -52,6 +55,27 @@ HISTORY_FILE = "history.json"
 CONFIG_FILE = "config.json"
 # settings that do not change what is computed: a resumed run may change them
 _MACHINERY = {"workers", "threads", "log_every"}
+# Every batch's sparse tensors have other sizes, and glibc's malloc keeps the freed blocks of one
+# step in pieces the next cannot reuse: a CPU run's heap grew by about 30 MB a batch, to 8 GB.
+# Handing the free blocks back every 10 steps holds it at 1.5-3 GB at no measurable cost (every
+# step: 30 % slower; benchmarks/train_memory.py). The weights come out the same to the bit.
+TRIM_EVERY = 10
+
+
+@functools.cache
+def _malloc_trim():
+    """glibc's malloc_trim, or None where the C library has none (macOS, musl)."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def release_freed_memory() -> None:
+    """Return the heap's free blocks to the system (glibc; a no-op elsewhere)."""
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
 
 
 # ---------------------------------------------------------------------------- pieces
@@ -312,6 +336,8 @@ class Trainer:
                 torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
             self.optimizer.step()
             self.step += 1
+            if self.step % TRIM_EVERY == 0:
+                release_freed_memory()
             now = time.perf_counter()
             rate = len(batch["y"]) * ctx.world_size / max(now - tick, 1e-9)  # scans/s, loading included
             tick = now
