@@ -57,8 +57,8 @@ CONFIG_FILE = "config.json"
 _MACHINERY = {"workers", "threads", "log_every"}
 # Every batch's sparse tensors have other sizes, and glibc's malloc keeps the freed blocks of one
 # step in pieces the next cannot reuse: a CPU run's heap grew by about 30 MB a batch, to 8 GB.
-# Handing the free blocks back every 10 steps holds it at 1.5-3 GB at no measurable cost (every
-# step: 30 % slower; benchmarks/train_memory.py). The weights come out the same to the bit.
+# Handing the free blocks back every 10 steps holds it at 1.5-3 GB within the noise of the step
+# time (every step: 30 % slower; benchmarks/train.py --memory). The weights are the same to the bit.
 TRIM_EVERY = 10
 
 
