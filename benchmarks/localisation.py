@@ -1,5 +1,7 @@
 """Map localisation by LiDAR against the simulator's truth: how far along and across the road the
-localised position and the GPS fix are off, near junctions and elsewhere, and the cost per frame.
+localised position and the GPS fix are off, near junctions and elsewhere, and the cost per frame;
+and per corner of the tour, how far along the road the localiser places the car on the approach
+(the 15 m before the node, where a policy reads its turn-in from the map).
 
 The expert reference drives the junction tour of the test track (a tour per seed, leg by leg) while the
 localiser (`lidarnav.data.localise`) runs beside it on the car's sensors: scan, wheel speed, INS
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections import defaultdict
 import tempfile
 import time
 from dataclasses import replace
@@ -33,6 +36,7 @@ def main() -> int:
 
     from lidarnav.data.localise import LocaliserConfig, localiser_for
     from lidarnav.eval.closed_loop import ExpertReference, Town, run_episode
+    from lidarnav.eval.metrics import maneuver_of
     from lidarnav.eval.scenarios import intersection_scenarios
     from lidarnav.files import write_json
 
@@ -58,7 +62,7 @@ def main() -> int:
                               (fix - truth) @ across, near, self.localiser.last is not None, cost))
             return super().control(frame)
 
-    rows = []
+    rows, approaches = [], defaultdict(list)  # (node, maneuver) -> along-road errors before it
     with tempfile.TemporaryDirectory() as tmp:
         town = None
         for sc in intersection_scenarios(args.seeds):
@@ -69,6 +73,11 @@ def main() -> int:
                 expert = Scored()
                 ep = run_episode(town, path, expert, sc.seed, replace(loop, faults=None), start,
                                  distance_m=args.metres - driven)
+                along = np.array([row[0] for row in expert.rows])
+                for js, turn, node in ep.junctions:
+                    if maneuver_of(turn) != "straight":
+                        before = (ep.s >= js - args.near_m) & (ep.s <= js)
+                        approaches[node, maneuver_of(turn)] += along[before].tolist()
                 rows += expert.rows
                 driven += float(ep.distance[-1])
                 if driven >= args.metres - 1.0:
@@ -96,6 +105,13 @@ def main() -> int:
               f"{o['localised_rms_across_m']:.2f} m (mean {o['localised_mean_across_m']:+.2f}); "
               f"GPS {o['gps_rms_along_m']:.2f} / {o['gps_rms_across_m']:.2f} m")
     print(f"registrations taken in {out['registrations_taken']:.0%} of frames, {out['step_ms_median']:.1f} ms a frame (median)")
+    out["approaches"] = [{"node": int(node), "maneuver": m, "frames": len(e), "localised_mean_along_m": float(np.mean(e)),
+                          "localised_rms_along_m": float(np.sqrt(np.mean(np.square(e))))}
+                         for (node, m), e in sorted(approaches.items()) if e]
+    print(f"along the road in the {args.near_m:g} m before each corner (+: the map shows the corner early):")
+    for a in out["approaches"]:
+        print(f"  node {a['node']:3d} {a['maneuver']:5s} {a['frames']:4d} frames: mean {a['localised_mean_along_m']:+.2f} m, "
+              f"RMS {a['localised_rms_along_m']:.2f} m")
     if args.json:
         write_json(args.json, out)
     return 0
