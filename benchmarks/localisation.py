@@ -105,13 +105,14 @@ def main() -> int:
               f"{o['localised_rms_across_m']:.2f} m (mean {o['localised_mean_across_m']:+.2f}); "
               f"GPS {o['gps_rms_along_m']:.2f} / {o['gps_rms_across_m']:.2f} m")
     print(f"registrations taken in {out['registrations_taken']:.0%} of frames, {out['step_ms_median']:.1f} ms a frame (median)")
-    out["approaches"] = [{"node": int(node), "maneuver": m, "frames": len(e), "localised_mean_along_m": float(np.mean(e)),
+    out["approaches"] = [{"node": int(node), "maneuver": m, "frames": len(e),
+                          "localised_mean_along_m": float(np.mean(e)),
                           "localised_rms_along_m": float(np.sqrt(np.mean(np.square(e))))}
                          for (node, m), e in sorted(approaches.items()) if e]
     print(f"along the road in the {args.near_m:g} m before each corner (+: the map shows the corner early):")
     for a in out["approaches"]:
-        print(f"  node {a['node']:3d} {a['maneuver']:5s} {a['frames']:4d} frames: mean {a['localised_mean_along_m']:+.2f} m, "
-              f"RMS {a['localised_rms_along_m']:.2f} m")
+        print(f"  node {a['node']:3d} {a['maneuver']:5s} {a['frames']:4d} frames: "
+              f"mean {a['localised_mean_along_m']:+.2f} m, RMS {a['localised_rms_along_m']:.2f} m")
     if args.json:
         write_json(args.json, out)
     return 0

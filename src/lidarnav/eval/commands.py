@@ -157,8 +157,9 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         for fusion in fusions:
             if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
-            controllers += [dict(checkpoint=str(ckpt), name=name, fusion=fusion, show_route=show, skip_repeated=skip_repeated,
-                                 lead_s=lead_s, localise=localise, fusion_window_s=fusion_window_s, shadow=shadow)
+            controllers += [dict(checkpoint=str(ckpt), name=name, fusion=fusion, show_route=show,
+                                 skip_repeated=skip_repeated, lead_s=lead_s, localise=localise,
+                                 fusion_window_s=fusion_window_s, shadow=shadow)
                             for show in routes]
     if expert:
         controllers.append(dict(checkpoint=None, timing_sigma=expert_timing))
