@@ -203,12 +203,16 @@ def turn_in_table(results: list[dict]) -> str:
             + _table(["controller", "node", "maneuver", "passages", "expert", "policy", "early", "tighter (deg)"], rows))
 
 
+# each suite's table and its heading in the report, in the order both show them
+SUITE_TABLES = (("lane", "Lane-stable", lane_table), ("recovery", "Recovery", recovery_table),
+                ("intersections", "Intersections", intersection_tables))
+
+
 def suite_tables(results: list[dict]) -> str:
     """The tables of every suite in the results (and the turn-in table of shadow runs), as the
     drive command prints them."""
     suites = {r["suite"] for r in results}
-    tables = [table(results) for suite, table in (("lane", lane_table), ("recovery", recovery_table),
-                                                  ("intersections", intersection_tables)) if suite in suites]
+    tables = [table(results) for suite, _, table in SUITE_TABLES if suite in suites]
     if any(r.get("shadow") for r in results):
         tables.append(turn_in_table(results))
     return "\n\n".join(tables)
@@ -223,17 +227,16 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
     if data.get("note"):
         parts += [data["note"], ""]
     suites = {r["suite"] for r in results}
-    if "lane" in suites:
-        parts += ["## Lane-stable", "", lane_table(results), ""]
-    if "recovery" in suites:
-        parts += ["## Recovery", "", recovery_table(results), ""]
-        for i, (ctrl, group) in enumerate(sorted(_groups(results, "recovery", ("controller",)).items())):
-            name = f"recovery-{i:02d}.png"
-            plot_recovery(group, out / name)
-            parts += [f"![recovery of {ctrl[0]}]({name})", ""]
-    if "intersections" in suites:
-        parts += ["## Intersections", "", intersection_tables(results), ""]
-        if any(r.get("shadow") for r in results):
+    for suite, heading, table in SUITE_TABLES:
+        if suite not in suites:
+            continue
+        parts += [f"## {heading}", "", table(results), ""]
+        if suite == "recovery":
+            for i, (ctrl, group) in enumerate(sorted(_groups(results, "recovery", ("controller",)).items())):
+                name = f"recovery-{i:02d}.png"
+                plot_recovery(group, out / name)
+                parts += [f"![recovery of {ctrl[0]}]({name})", ""]
+        if suite == "intersections" and any(r.get("shadow") for r in results):
             parts += [turn_in_table(results), ""]
     sim = sum(r["metrics"]["duration_s"] for r in results)
     wall = sum(r["wall_s"] for r in results)
