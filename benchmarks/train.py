@@ -12,8 +12,8 @@ data loading is not included (benchmarks/loader.py measures it).
 With --memory it measures instead how far the heap of a CPU training run grows, with and without
 handing freed blocks back to the system every `TRIM_EVERY` steps (trainer.release_freed_memory).
 Each arm runs in a fresh process: training steps of the navigation hybrid policy at 0.4 m on
-batches of the scans drawn at random, each turned by a random yaw (as the rotation augmentation
-does), so that every batch has other sizes, as in a real run. It reports the anonymous resident
+batches of the scans drawn at random, each augmented as training augments a sample, so that
+every batch has other sizes, as in a real run. It reports the anonymous resident
 memory (RssAnon) after the first step and at the end, and the median step time:
 
     python benchmarks/train.py --memory --steps 120 --threads 1 --json bench-results/train_memory.json
@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import statistics
@@ -88,24 +87,24 @@ class TrainStep:
 
 
 def memory_arm(trim: bool, steps: int, batch_size: int) -> dict:
-    """One --memory arm: `steps` steps on random batches of randomly turned scans."""
+    """One --memory arm: `steps` steps on random batches of the scans, each augmented as training
+    augments a cached sample (data.augment.Augmenter: turned, shifted, scaled, voxelized again)."""
     import numpy as np
+    import torch
 
+    from lidarnav.data.augment import Augmenter
     from lidarnav.data.points import prepare_points
     from lidarnav.train.trainer import TRIM_EVERY, release_freed_memory
 
     rng = np.random.default_rng(0)
-    raw = raw_scans()
+    samples = [dict(zip(("coords", "feats"), prepare_points(s, 0.4)), y=torch.zeros(10), maneuver=torch.tensor(0))
+               for s in raw_scans()]
+    augment = Augmenter(0.4, np.arange(1.0, 11.0))
     train_step = TrainStep(True, batch_size)
     times, heap = [], []
     for step in range(1, steps + 1):
-        pick = []
-        for i in rng.integers(0, len(raw), batch_size):
-            c, s = math.cos(yaw := rng.uniform(-math.pi / 12, math.pi / 12)), math.sin(yaw)
-            pts = raw[i].copy()
-            pts[:, 0], pts[:, 1] = c * raw[i][:, 0] - s * raw[i][:, 1], s * raw[i][:, 0] + c * raw[i][:, 1]
-            pick.append(prepare_points(pts, 0.4))
-        times.append(train_step(pick))
+        picked = [augment(samples[i], rng) for i in rng.integers(0, len(samples), batch_size)]
+        times.append(train_step([(a["coords"], a["feats"]) for a in picked]))
         if trim and step % TRIM_EVERY == 0:
             release_freed_memory()
         heap.append(anon_mb())
