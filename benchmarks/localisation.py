@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections import defaultdict
 import tempfile
 import time
+from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 
@@ -75,9 +75,9 @@ def main() -> int:
                                  distance_m=args.metres - driven)
                 along = np.array([row[0] for row in expert.rows])
                 for js, turn, node in ep.junctions:
-                    if maneuver_of(turn) != "straight":
+                    if (maneuver := maneuver_of(turn)) != "straight":
                         before = (ep.s >= js - args.near_m) & (ep.s <= js)
-                        approaches[node, maneuver_of(turn)] += along[before].tolist()
+                        approaches[node, maneuver] += along[before].tolist()
                 rows += expert.rows
                 driven += float(ep.distance[-1])
                 if driven >= args.metres - 1.0:
