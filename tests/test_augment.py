@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from lidarnav.data.augment import AugmentConfig, Augmenter, shift_correction, warp_map, yaw_correction
+from lidarnav.data.augment import AugmentConfig, Augmenter, move_points, shift_correction, warp_map, yaw_correction
 from lidarnav.data.routemap import ROUTE_CHANNEL, metres_to_pixels
 
 L = 20.0
@@ -80,6 +80,43 @@ def test_warp_map_moves_a_dot_like_the_world():
     rr, cc = np.argwhere(warped[0])[0]
     er, ec = metres_to_pixels(np.array(0.0), np.array(15.0), shape, res)  # (0, 20) - (0, 5)
     assert abs(rr - er) <= 1 and abs(cc - ec) <= 1
+
+
+def test_route_points_move_with_the_map():
+    shape, res = (64, 64), 80.0 / 64
+    points = np.array([[20.0, 0.0], [10.0, -8.0], [-5.0, 12.5]])
+    image = np.zeros((2, *shape), np.uint8)
+    for x, y in points:
+        r, c = np.rint(metres_to_pixels(np.array(x), np.array(y), shape, res)).astype(int)
+        image[:, r, c] = 255
+    angle, shift = 0.4, (1.5, -3.0)
+    warped = warp_map(image, angle, shift, res)
+    for x, y in move_points(points, angle, shift):  # every moved point lands on a lit pixel of the warped map
+        r, c = np.rint(metres_to_pixels(np.array(x), np.array(y), shape, res)).astype(int)
+        assert warped[0, r - 1:r + 2, c - 1:c + 2].max() == 255
+    np.testing.assert_allclose(move_points(np.array([[20.0, 0.0]]), math.pi / 2, (0.0, -5.0)), [[0.0, 15.0]], atol=1e-12)
+
+
+def test_augmenter_moves_route_points_and_hides_them_with_the_route():
+    aug = Augmenter(0.2, np.arange(10.0), map_resolution=80 / 64)
+    route = torch.tensor([[5.0 * i, 1.5] for i in range(8)])
+    seen = hidden = 0
+    for seed in range(200):
+        for maneuver in (0, 1):
+            s = {**sample(maneuver), "route": route}
+            a = aug(s, np.random.default_rng(seed))
+            gen = np.random.default_rng(seed)
+            gen.uniform(0.95, 1.05)
+            delta = gen.uniform(-math.radians(10), math.radians(10))
+            angle, shift = delta + gen.normal(0.0, math.pi / 20), gen.normal(0.0, 3.0, size=2)
+            blackout, drop = gen.random(2) < (0.25, 0.25)
+            if maneuver == 0 and (blackout or drop):
+                assert not a["route"].any()
+                hidden += 1
+            else:
+                np.testing.assert_allclose(a["route"].numpy(), move_points(route.numpy(), angle, shift), atol=1e-5)
+                seen += 1
+    assert hidden > 50 and seen > 300 and a["route"].dtype == torch.float32
 
 
 def sample(maneuver: int, with_map: bool = True) -> dict:

@@ -123,23 +123,28 @@ def test_maps_drawn_again_from_a_cache_equal_a_cache_prepared_from_the_scans(cac
     from lidarnav.cli import main
 
     drive_path, root, summary = cache
-    config = replace(CONFIG, map=MapConfig(size=32, extent=40.0, route_width=1.25, route_fade=20.0))
+    config = replace(CONFIG, map=MapConfig(size=32, extent=40.0, route_width=1.25, route_fade=20.0, route_points=6))
     direct = prepare([drive_path], tmp_path / "direct", config)
     scanless = tmp_path / "drive_a"
     shutil.copytree(drive_path, scanless, ignore=shutil.ignore_patterns("velodyne_points"))
     monkeypatch.setattr(dataset, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
     args = ["prepare", str(scanless), "--out", str(tmp_path / "redrawn"), "--maps-from", str(root),
             "--shard-size", "8", "--k", "10", "--spacing", "1.0",
-            "--map-size", "32", "--map-extent", "40", "--map-route-width", "1.25", "--map-route-fade", "20"]
+            "--map-size", "32", "--map-extent", "40", "--map-route-width", "1.25", "--map-route-fade", "20",
+            "--map-route-points", "6"]
     assert main(args) == 0
     assert f"{direct['samples']} samples" in capsys.readouterr().out and direct["bad_frames"] == summary["bad_frames"]
     files = sorted(p.relative_to(tmp_path / "direct") for p in (tmp_path / "direct").rglob("*") if p.is_file())
-    assert len(files) == 1 + 1 + 8 * summary["shards_written"]  # cache.json, the track, 8 files a shard
+    assert len(files) == 1 + 1 + 9 * summary["shards_written"]  # cache.json, the track, 9 files a shard
     for name in files:  # byte for byte what preparing from the scans writes
         assert (tmp_path / "redrawn" / name).read_bytes() == (tmp_path / "direct" / name).read_bytes(), name
     shard = Path("shards") / "drive_a-00000"
     assert not np.array_equal(np.load(root / shard / "map.npy"), np.load(tmp_path / "redrawn" / shard / "map.npy"))
     assert (root / shard / "feats.npy").samefile(tmp_path / "redrawn" / shard / "feats.npy")  # linked, not copied
+    route = np.load(tmp_path / "redrawn" / shard / "route.npy")
+    assert route.shape == (len(np.load(root / shard / "frame.npy")), 6, 2) and not (root / shard / "route.npy").exists()
+    batch = collate([SampleCache(tmp_path / "redrawn")[i] for i in range(3)])
+    assert batch["route"].shape == (3, 6, 2) and torch.equal(batch["route"][0], torch.from_numpy(route[0]))
     with pytest.raises(ValueError, match="other settings than the map's"):
         prepare([scanless], tmp_path / "other", replace(config, voxel_size=0.4), maps_from=root)
     with pytest.raises(ValueError, match="not a sample cache"):

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lidarnav.data.routemap import (ROAD_CHANNEL, ROUTE_CHANNEL, ROUTE_FLOOR, MapConfig, Polylines, RouteMapper,
-                                    match_to_route, metres_to_pixels, pixels_to_metres, render_map)
+                                    match_to_route, metres_to_pixels, pixels_to_metres, render_map, to_car_frame)
 
 KREMS = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm" / "krems.osm.pbf"
 CFG = MapConfig(size=64, extent=80.0)
@@ -63,6 +63,32 @@ def test_a_faded_route_tells_the_approach_of_an_acute_corner_from_its_exit_leg()
     assert image.max() == 255 and image[image > 0].min() >= ROUTE_FLOOR
     with pytest.raises(ValueError, match="route_fade"):
         MapConfig(route_fade=-1.0)
+
+
+def test_route_points_run_along_an_acute_corner_in_the_car_frame(tmp_path):
+    # the corner of the test above, the car 1.5 m right of the approach's centre line, 20 m before
+    # the node and facing north: the points go up the approach, then back along the exit leg
+    pytest.importorskip("osmium")
+    from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
+
+    out = np.array([-math.sin(math.radians(36)), -math.cos(math.radians(36))])
+    proj = LocalProjection(48.4, 15.6)
+    latlon = np.stack(proj.to_latlon(*np.array([[0.0, -20.0], [0.0, 20.0], [0.0, 20.0] + 40.0 * out]).T), axis=1)
+    nodes = [OsmNode(i + 1, float(lat), float(lon)) for i, (lat, lon) in enumerate(latlon)]
+    osm = write_osm(tmp_path / "corner.osm", nodes, [OsmWay(1, [1, 2, 3], {"highway": "residential"})],
+                    bounds=(48.39, 15.59, 48.41, 15.61))
+    mapper = RouteMapper(osm, latlon, MapConfig(route_points=8, route_step=5.0))
+    points = mapper.route_ahead(np.array([1.5, 0.0]), math.pi / 2, 20.0)
+    assert points.dtype == np.float32 and points.shape == (8, 2)
+    expected = [(5.0 * i, 1.5) for i in range(5)] + [(20.0 + 5.0 * i * out[1], 1.5 - 5.0 * i * out[0]) for i in (1, 2, 3)]
+    np.testing.assert_allclose(points, expected, atol=0.01)  # x ahead, y left (the projection's round trip: mm)
+    np.testing.assert_allclose(np.stack(to_car_frame(np.array([[1.5, 7.0], [0.0, 0.0]]), np.array([1.5, 0.0]), math.pi / 2), 1),
+                               [[7.0, 0.0], [0.0, 1.5]], atol=1e-12)
+    past_the_end = mapper.route_ahead(np.array([1.5, 0.0]), math.pi / 2, 70.0)
+    np.testing.assert_allclose(past_the_end[2:], np.repeat(past_the_end[2:3], 6, axis=0))  # the end repeated
+    assert not mapper.route_ahead(np.array([np.nan, 0.0]), math.pi / 2, 20.0).any()  # no position: zeros
+    with pytest.raises(ValueError, match="route_points"):
+        MapConfig(route_points=-1)
 
 
 def test_polylines_near_keeps_every_line_that_passes_within_reach():

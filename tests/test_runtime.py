@@ -180,6 +180,25 @@ def test_route_map_follows_the_gps_fix(tmp_path):
         rt.step(_scan(rng), Odometry(0.4, 10.0, 0.0), None, None)
 
 
+def test_route_points_given_to_a_policy_that_reads_them(tmp_path):
+    route, proj = _straight_route(tmp_path)
+    torch.manual_seed(0)
+    policy = Policy(PolicyConfig(k=K, hidden=(32,), route_points=6))
+    seen = []
+    policy.route_encoder.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    prepare = replace(PREP, map=MapConfig(route_points=6, route_step=3.0))
+    rt = Runtime(policy, prepare=prepare, localise=False)
+    lat, lon = proj.to_latlon(np.array(10.0), np.array(0.5))  # 0.5 m left of the route, heading east along it
+    gps = GpsFix(float(lat), float(lon), 0.0)
+    assert math.isfinite(rt.step(_scan(np.random.default_rng(6)), Odometry(0.0, 10.0, 0.0), gps, route))
+    np.testing.assert_allclose(seen[-1][0].numpy(), [[3.0 * i, -0.5] for i in range(6)], atol=0.01)
+    Runtime(policy, prepare=prepare, localise=False, show_route=False).step(
+        _scan(np.random.default_rng(6)), Odometry(0.0, 10.0, 0.0), gps, route)
+    assert not seen[-1].any()  # no route shown: no points either, as in training's route dropout
+    with pytest.raises(ValueError, match="route points"):
+        Runtime(policy, prepare=PREP)
+
+
 def test_bad_input_and_mismatched_lookaheads():
     rt = Runtime(StandIn(), prepare=PREP)
     with pytest.raises(ValueError, match="scan"):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -233,8 +234,40 @@ def test_map_coords_fine_tune_from_a_map_policy_without_them_starts_as_the_same_
         assert torch.allclose(before.x, after.x, atol=1e-6) and torch.allclose(before.nig.nu, after.nig.nu, atol=1e-6)
         policy.map_encoder.convs[0].weight[:, 2:] += 0.5  # the coordinate channels do reach the output
         assert not torch.allclose(policy(lidar, image).x, before.x, atol=1e-6)
-    with pytest.raises(ValueError, match="map_coords needs a policy with a map"):
+    with pytest.raises(ValueError, match="need a policy with a map"):
         Trainer(config.with_overrides(["map=false", "map_coords=true"]), [train], [val], tmp_path / "x", progress=False)
+
+
+def test_route_points_fine_tune_from_a_map_policy_without_them_starts_as_the_same_function(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=1"])
+    Trainer(config, [train], [val], tmp_path / "base", progress=False).fit()
+    base, _ = load_policy(tmp_path / "base" / BEST_FILE)
+    stored = PrepareConfig.from_json(json.loads((train / "cache.json").read_text()))
+    with_points = replace(stored, map=replace(stored.map, route_points=5))
+    routed = []
+    for drive, cache in (("drive_a", train), ("drive_b", val)):  # the same samples with route points
+        prepare([train.parent / drive], tmp_path / cache.name, with_points, maps_from=cache)
+        routed.append(tmp_path / cache.name)
+    widened = Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}"]), routed[:1], routed[1:],
+                      tmp_path / "route", progress=False)
+    policy = widened.policy.eval()
+    assert policy.config.route_points == 5 and policy.head.hidden[0].in_features == base.head.hidden[0].in_features + 64
+    batch = collate([widened.val_set[i] for i in range(4)])
+    lidar, image, route = batch["lidar"], batch["map"], batch["route"]
+    assert route.shape == (4, 5, 2) and route.abs().max() > 1.0
+    with torch.no_grad():
+        before, after = base(lidar, image), policy(lidar, image, route)
+        assert torch.allclose(before.x, after.x, atol=1e-6) and torch.allclose(before.nig.nu, after.nig.nu, atol=1e-6)
+        policy.head.hidden[0].weight[:, -64:] += 0.5  # the route points do reach the output
+        assert not torch.allclose(policy(lidar, image, route).x, before.x, atol=1e-6)
+        with pytest.raises(ValueError, match="takes the route ahead"):
+            policy(lidar, image)
+        with pytest.raises(ValueError, match="takes no route points"):
+            base(lidar, image, route)
+    widened.fit()  # and it trains
+    trained, record = load_policy(tmp_path / "route" / BEST_FILE)
+    assert trained.config.route_points == 5 and record["prepare_config"]["map"]["route_points"] == 5
 
 
 def test_turn_share_oversamples_turn_frames(caches, tmp_path):

@@ -13,7 +13,8 @@ For each sample, in the sensor frame (x forward, y left, z up):
 - map (when present): rotate by the same delta plus N(0, pi/20) (GPS heading noise) and shift by
   N(0, 3 m) in x and y (GPS position noise); then, on lane-stable frames only, black out the whole
   map with p = 0.25 and, independently, remove the route channel with p = 0.25 (on a turn the
-  route is what decides the label, so it is never hidden there).
+  route is what decides the label, so it is never hidden there). The route points beside the
+  map (routemap.MapConfig.route_points) move with it and are zeroed with it.
 
 The points are re-voxelized after the transform, at the cache's voxel size.
 """
@@ -101,6 +102,13 @@ def warp_map(image: np.ndarray, angle: float, shift: tuple[float, float], resolu
     return out
 
 
+def move_points(points: np.ndarray, angle: float, shift: tuple[float, float]) -> np.ndarray:
+    """Sensor-frame points [N, 2] moved as `warp_map` moves the map: p' = R(angle) p + shift."""
+    c, s = math.cos(angle), math.sin(angle)
+    p = np.asarray(points, dtype=np.float64)
+    return np.stack([c * p[:, 0] - s * p[:, 1] + shift[0], s * p[:, 0] + c * p[:, 1] + shift[1]], axis=1)
+
+
 class Augmenter:
     """Augment cached samples (dicts with coords, feats, y, maneuver and optionally map)."""
 
@@ -149,4 +157,8 @@ class Augmenter:
                 if drop_route:
                     image[ROUTE_CHANNEL] = 0
             out["map"] = torch.as_tensor(image)
+            if "route" in sample:
+                hidden = int(sample["maneuver"]) == LANE_STABLE and (blackout or drop_route)
+                out["route"] = torch.zeros_like(sample["route"]) if hidden else torch.as_tensor(
+                    move_points(np.asarray(sample["route"]), angle, (shift[0], shift[1] - lateral)), dtype=torch.float32)
         return out

@@ -14,6 +14,8 @@ else from the curvature) and, when the drive has map.osm and route.json, the rou
         offsets.npy                  int64 [n + 1]: sample i is rows offsets[i]:offsets[i+1]
         y.npy maneuver.npy frame.npy [n, K], [n], [n]
         map.npy                      uint8 [n, 2, S, S], only for drives with a map
+        route.npy                    float32 [n, P, 2], the route ahead (routemap.RouteMapper.route_ahead),
+                                     only for drives with a map and MapConfig.route_points > 0
         bad_frames.json              frames of the shard's range reported and skipped
     CACHE/tracks/<drive>.npy         float64 [frames, 2]: every frame's localised position (world
                                      m, NaN where unusable), for a rerun
@@ -21,7 +23,7 @@ else from the curvature) and, when the drive has map.osm and route.json, the rou
 A shard or track is written under a temporary name and renamed into place, so a killed run
 leaves only whole ones, and a rerun skips them (resumable). `SampleCache` memory-maps the shards.
 
-`prepare(..., maps_from=CACHE)` (`--maps-from`) draws only the route maps again, with another
+`prepare(..., maps_from=CACHE)` (`--maps-from`) draws only the route maps (and points) again, with another
 MapConfig, and takes everything else from a cache of the same drives: a map encoding is tried in
 minutes, from drives whose scans were deleted after they were prepared.
 """
@@ -57,6 +59,7 @@ CONFIG_FILE = "cache.json"
 SHARDS = "shards"
 TRACKS = "tracks"
 _INT16 = np.iinfo(np.int16)
+MAP_FILES = ("map.npy", "route.npy")  # what --maps-from draws again
 
 
 @dataclass(frozen=True)
@@ -177,7 +180,7 @@ def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareCon
     """The arrays of one shard: the samples of label rows `rows`, bad frames reported and left out."""
     labels, maneuvers, mapper, positions, progress = plan
     row_of = {int(labels.frames[r]): r for r in rows}
-    coords, feats, kept, maps = [], [], [], []
+    coords, feats, kept, maps, routes = [], [], [], [], []
     for frame in drive.frames(labels.frames[rows]):
         c, f = prepare_points(frame.scan, config.voxel_size, config.min_range)
         if len(c) == 0:
@@ -192,6 +195,7 @@ def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareCon
         kept.append(r)
         if mapper is not None:
             maps.append(mapper.render_frame(positions[r], frame.oxts["yaw"], progress[r]))
+            routes.append(mapper.route_ahead(positions[r], frame.oxts["yaw"], progress[r]))
         bar.update(1)
     bar.update(len(rows) - len(kept))
     arrays = {
@@ -203,8 +207,16 @@ def _build_shard(drive: Drive, plan: tuple, rows: np.ndarray, config: PrepareCon
         "frame": labels.frames[kept].astype(np.int32),
     }
     if mapper is not None:
-        arrays["map"] = np.stack(maps) if maps else np.zeros((0, 2, config.map.size, config.map.size), np.uint8)
+        arrays.update(_map_arrays(maps, routes, config.map))
     return arrays
+
+
+def _map_arrays(maps: list[np.ndarray], routes: list[np.ndarray], config: MapConfig) -> dict[str, np.ndarray]:
+    """A shard's route maps, and its route points when the config asks for them."""
+    out = {"map": np.stack(maps) if maps else np.zeros((0, 2, config.size, config.size), np.uint8)}
+    if config.route_points:
+        out["route"] = np.stack(routes) if routes else np.zeros((0, config.route_points, 2), np.float32)
+    return out
 
 
 def _shards(drive: Drive, plan: tuple, config: PrepareConfig) -> list[tuple[str, np.ndarray]]:
@@ -215,16 +227,17 @@ def _shards(drive: Drive, plan: tuple, config: PrepareConfig) -> list[tuple[str,
 
 
 def _redrawn_shard(source: Path, drive: Drive, plan: tuple) -> dict[str, np.ndarray]:
-    """The route maps of `source`'s samples (a shard of another cache, from the same drive and
-    labels) drawn again as `plan`'s mapper says; none for a drive without a map."""
+    """The route maps (and points) of `source`'s samples (a shard of another cache, from the same
+    drive and labels) drawn again as `plan`'s mapper says; none for a drive without a map."""
     labels, _, mapper, positions, progress = plan
     if mapper is None:
         return {}
     row_of = {int(f): r for r, f in enumerate(labels.frames)}
     rows = [row_of[int(f)] for f in np.load(source / "frame.npy")]
-    maps = [mapper.render_frame(positions[r], drive.oxts["yaw"][labels.frames[r]], progress[r]) for r in rows]
-    size = mapper.config.size
-    return {"map": np.stack(maps) if maps else np.zeros((0, 2, size, size), np.uint8)}
+    yaw = drive.oxts["yaw"][labels.frames[rows]]
+    maps = [mapper.render_frame(positions[r], yaw[i], progress[r]) for i, r in enumerate(rows)]
+    routes = [mapper.route_ahead(positions[r], yaw[i], progress[r]) for i, r in enumerate(rows)]
+    return _map_arrays(maps, routes, mapper.config)
 
 
 def _maps_source(source: Path, config: PrepareConfig) -> Path:
@@ -304,7 +317,7 @@ def prepare(drives: Sequence[str | os.PathLike], out: str | os.PathLike, config:
                     summary["samples"] += len(arrays["frame"])
                 else:
                     arrays = _redrawn_shard(source / SHARDS / name, drive, plan)
-                    linked = [f for f in sorted((source / SHARDS / name).iterdir()) if f.name != "map.npy"]
+                    linked = [f for f in sorted((source / SHARDS / name).iterdir()) if f.name not in MAP_FILES]
                     _save_shard(shard, arrays, linked=linked)
                     bad.update({int(i): why for i, why in json.loads((shard / "bad_frames.json").read_text()).items()})
                     summary["samples"] += len(np.load(shard / "frame.npy", mmap_mode="r"))  # the linked source's
@@ -386,8 +399,9 @@ class SampleCache(torch.utils.data.Dataset):
             "frame": torch.tensor(int(arrays["frame"][j])),
             "drive": self.shards[s].name.rsplit("-", 1)[0],
         }
-        if "map" in arrays:
-            sample["map"] = torch.from_numpy(np.array(arrays["map"][j]))
+        for key in ("map", "route"):
+            if key in arrays:
+                sample[key] = torch.from_numpy(np.array(arrays[key][j]))
         if self.augmenter is not None:
             sample = self.augmenter(sample, np.random.default_rng([self.seed, self.epoch, i]))
         return sample
@@ -395,7 +409,8 @@ class SampleCache(torch.utils.data.Dataset):
 
 def collate(batch: Sequence[dict]) -> dict:
     """Batch samples: lidar = SparseTensor (batch index first), y [B, K], maneuver [B], frame [B],
-    drive (list), and map float32 [B, 2, S, S] in [0, 1] when every sample has one."""
+    drive (list), and map float32 [B, 2, S, S] in [0, 1] (and route float32 [B, P, 2]) when every
+    sample has one."""
     with_map = sum("map" in s for s in batch)
     if with_map not in (0, len(batch)):
         raise ValueError(f"{with_map} of {len(batch)} samples have a map; prepare map and map-less drives into separate caches")
@@ -408,6 +423,8 @@ def collate(batch: Sequence[dict]) -> dict:
     }
     if with_map:
         out["map"] = torch.stack([s["map"] for s in batch]).to(torch.float32) / 255.0
+    if with_map and all("route" in s for s in batch):
+        out["route"] = torch.stack([s["route"] for s in batch]).to(torch.float32)
     return out
 
 
@@ -421,7 +438,8 @@ def _prepare_command(args: argparse.Namespace) -> int:
         min_range=args.min_range,
         labels=LabelConfig(k=args.k, spacing=args.spacing, min_speed=args.min_speed),
         map=MapConfig(size=args.map_size, extent=args.map_extent, road_width=args.map_road_width,
-                      route_width=args.map_route_width, route_fade=args.map_route_fade),
+                      route_width=args.map_route_width, route_fade=args.map_route_fade,
+                      route_points=args.map_route_points, route_step=args.map_route_step),
         feats_dtype=args.feats_dtype,
         shard_size=args.shard_size,
         localise=args.localise,
@@ -449,6 +467,11 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
                    help="metres wide the map draws every road (default %(default)s)")
     p.add_argument("--map-route-width", type=float, default=MapConfig.route_width,
                    help="metres wide the map draws the route (default %(default)s)")
+    p.add_argument("--map-route-points", type=int, default=MapConfig.route_points,
+                   help="also give the route ahead as this many points in the car's frame (not the paper's; "
+                        "default %(default)s: the image alone)")
+    p.add_argument("--map-route-step", type=float, default=MapConfig.route_step,
+                   help="metres between the route points along the route (default %(default)s)")
     p.add_argument("--map-route-fade", type=float, default=MapConfig.route_fade,
                    help="draw the route dimmer with every metre ahead of the car, down to a quarter at this many "
                         "metres, so that the map says which leg of a sharp corner comes first (default %(default)s: "

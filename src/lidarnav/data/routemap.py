@@ -9,6 +9,10 @@ Image convention (used by rendering and by augmentation): uint8 [2, H, W]; chann
 channel 1 the route, 255 on black. The car is at the image centre, facing up: row r, column c
 shows the point x = (cy - r) * res metres ahead and y = (cx - c) * res metres to the left, with
 (cy, cx) = ((H - 1) / 2, (W - 1) / 2) and res metres per pixel.
+
+Beside the image, `MapConfig.route_points` > 0 (not the paper's) also gives the policy the route
+ahead as points (`RouteMapper.route_ahead`): float32 [P, 2], the route centre line every
+`route_step` metres from the matched point on, in the same frame (x forward, y left, metres).
 """
 
 from __future__ import annotations
@@ -53,6 +57,10 @@ class MapConfig:
     then dimmer with every metre ahead, down to ROUTE_FLOOR at `route_fade` metres and beyond.
     Where a sharp corner's exit leg runs beside its approach, a binary route cannot say which
     stroke comes first, so where along the approach the corner is; the fade says it.
+
+    `route_points` > 0 adds the route ahead as that many points `route_step` metres apart (module
+    docstring): where the strokes of an acute corner's legs merge on the pixels, the points still
+    say how far ahead the corner is and how sharp.
     """
 
     size: int = 64
@@ -60,10 +68,13 @@ class MapConfig:
     road_width: float = 3.0
     route_width: float = 3.0
     route_fade: float = 0.0
+    route_points: int = 0
+    route_step: float = 2.0
 
     def __post_init__(self) -> None:
-        if self.size < 8 or self.extent <= 0 or self.route_fade < 0:
-            raise ValueError(f"MapConfig needs size >= 8, extent > 0 and route_fade >= 0: {self}")
+        if self.size < 8 or self.extent <= 0 or self.route_fade < 0 or self.route_points < 0 or self.route_step <= 0:
+            raise ValueError(f"MapConfig needs size >= 8, extent > 0, route_fade >= 0, route_points >= 0 "
+                             f"and route_step > 0: {self}")
 
     @property
     def resolution(self) -> float:
@@ -127,13 +138,19 @@ def route_turns(route: np.ndarray, junctions: np.ndarray, turn_angle: float = ma
     return np.unique(s[turn])
 
 
+def to_car_frame(xy: np.ndarray, position: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points [N, 2] (east, north m) -> (x forward, y left) metres of a car at `position`
+    facing `yaw` (rad from east, CCW)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    d = np.asarray(xy, dtype=np.float64) - position
+    return c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+
+
 def heading_up_pixels(xy: np.ndarray, position: np.ndarray, yaw: float, shape: tuple[int, int],
                       resolution: float) -> tuple[np.ndarray, np.ndarray]:
     """World points [N, 2] (east, north m) -> fractional (row, col) of a heading-up image around
     `position` facing `yaw` (rad from east, CCW)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    d = np.asarray(xy, dtype=np.float64) - position
-    return metres_to_pixels(c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], shape, resolution)
+    return metres_to_pixels(*to_car_frame(xy, position, yaw), shape, resolution)
 
 
 class Polylines:
@@ -263,6 +280,19 @@ class RouteMapper:
         cut = progress - behind
         route = np.concatenate([[point_at(self.route, self._arc, cut)], self.route[self._arc > cut]])
         return render_map(self.roads, route, p, float(yaw), config, car_arc=progress - max(cut, 0.0))
+
+    def route_ahead(self, position: np.ndarray, yaw: float, progress: float,
+                    config: MapConfig | None = None) -> np.ndarray:
+        """The route ahead, float32 [route_points, 2]: its points every route_step metres along the
+        route from `progress` (m) on (the last repeated past the route's end), in the frame of a
+        car at `position` facing `yaw` (x forward, y left, m); config as in `render_frame`. All
+        zeros without a position or heading, as the map is black then."""
+        config = config or self.config
+        p = np.asarray(position, dtype=np.float64)
+        if not (np.isfinite(p).all() and np.isfinite(yaw)):
+            return np.zeros((config.route_points, 2), np.float32)
+        points = point_at(self.route, self._arc, progress + config.route_step * np.arange(config.route_points))
+        return np.stack(to_car_frame(points.reshape(-1, 2), p, float(yaw)), axis=1).astype(np.float32)
 
     def render(self, lat: np.ndarray, lon: np.ndarray, yaw: np.ndarray) -> np.ndarray:
         """Maps uint8 [F, 2, size, size] at GPS fixes in driving order (lat, lon degrees; yaw rad)."""

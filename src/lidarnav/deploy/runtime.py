@@ -12,7 +12,8 @@ advances the odometry EKF to get the travelled distance d, and feeds the fusion 
 The policy is a `lidarnav.models.Policy` (or any module honouring its contract:
 `policy(lidar: SparseTensor, route_map: Tensor [1, 2, S, S] in [0, 1] | None)` returns
 `(x [1, K], nig)`, nig None for a deterministic head or (gamma, nu, alpha, beta) each [1, K]; a
-truthy `uses_map` says it takes maps) or a checkpoint file (`load_policy`).
+truthy `uses_map` says it takes maps; a policy whose config has route_points > 0 is also given
+the route ahead, `route` [1, P, 2], as a third argument) or a checkpoint file (`load_policy`).
 """
 
 from __future__ import annotations
@@ -144,6 +145,7 @@ class Runtime:
         self.prepare = prepare = prepare or PrepareConfig()
         self.policy = policy.eval()
         self.uses_map = bool(getattr(policy, "uses_map", False))
+        self.uses_route = self.uses_map and bool(getattr(getattr(policy, "config", None), "route_points", 0))
         self.show_route = show_route
         self.skip_repeated = skip_repeated
         self.lead_s = lead_s
@@ -155,6 +157,9 @@ class Runtime:
         if (k, spacing) != (prepare.labels.k, prepare.labels.spacing):
             raise ValueError(f"the policy predicts {k} lookaheads {spacing} m apart but the samples "
                              f"were prepared for {prepare.labels.k} at {prepare.labels.spacing} m")
+        if self.uses_route and config.route_points != prepare.map.route_points:
+            raise ValueError(f"the policy reads {config.route_points} route points but the samples were "
+                             f"prepared with {prepare.map.route_points}")
         self.fusion = EvidentialFusion(k, spacing, fusion, variance, window_s=fusion_window_s)
         self._variance = epistemic_var if variance == "epistemic" else predictive_var
         self.odometry = odometry if odometry is not None else OdometryEKF()
@@ -180,8 +185,9 @@ class Runtime:
         self._last_scan = None
 
     def _map(self, gps: GpsFix | None, route: RouteMapper | None, scan: np.ndarray,
-             odometry: Odometry) -> tuple[torch.Tensor, float | None]:
-        """The route map [1, 2, S, S] in [0, 1] (black without a position) and the route progress."""
+             odometry: Odometry) -> tuple[tuple[torch.Tensor, ...], float | None]:
+        """The policy's map inputs: the route map [1, 2, S, S] in [0, 1] (black without a position)
+        and, for a policy that reads them, the route points [1, P, 2]; and the route progress."""
         if route is None:
             raise ValueError("this policy takes route maps: step() needs a route")
         if self._track is None or self._track.mapper is not route:
@@ -195,15 +201,19 @@ class Runtime:
         if self._localiser is not None:
             position = self._localiser.step(odometry.t, odometry.speed, heading, position, scan)
         progress = self._track.progress
+        config = self.prepare.map
+        points = np.zeros((config.route_points, 2), np.float32)
         if position is None or not math.isfinite(heading):
-            size = self.prepare.map.size
-            image = np.zeros((2, size, size), np.uint8)  # GPS lost: what the cache renders then
+            image = np.zeros((2, config.size, config.size), np.uint8)  # GPS lost: what the cache renders then
         else:
             progress = self._track.advance(position)
-            image = route.render_frame(position, heading, progress, config=self.prepare.map)
+            image = route.render_frame(position, heading, progress, config=config)
             if not self.show_route:
                 image[ROUTE_CHANNEL] = 0
-        return torch.from_numpy(image)[None].to(torch.float32) / 255.0, progress
+            elif self.uses_route:
+                points = route.route_ahead(position, heading, progress, config=config)
+        inputs = (torch.from_numpy(image)[None].to(torch.float32) / 255.0,)
+        return inputs + ((torch.from_numpy(points)[None],) if self.uses_route else ()), progress
 
     @torch.no_grad()
     def step(self, scan: np.ndarray, odometry: Odometry, gps: GpsFix | None = None,
@@ -223,8 +233,8 @@ class Runtime:
         cfg = self.prepare
         coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
         lidar = sparse_collate([coords], [feats])
-        maps, progress = self._map(gps, route, scan, odometry) if self.uses_map else (None, None)
-        x, nig = self.policy(lidar, maps)
+        maps, progress = self._map(gps, route, scan, odometry) if self.uses_map else ((None,), None)
+        x, nig = self.policy(lidar, *maps)
         x = x.reshape(-1).double().numpy()
         nig_np = None if nig is None else tuple(p.reshape(-1).double().numpy() for p in nig)
         if not np.isfinite(x).all():

@@ -9,6 +9,9 @@ only how much road there is. Any image of at least 16 px a side works.
 With `coords` the first conv also reads two channels of the pixels' own coordinates (x and y in
 [-1, 1], CoordConv: Liu et al., NeurIPS 2018), so that how far ahead a corner lies is an input
 the convolutions can pass on directly rather than infer from where the padding is.
+
+`RouteEncoder` reads the route ahead as points (routemap.MapConfig.route_points, not the
+paper's): a small MLP over their car-frame coordinates, beside the image's features.
 """
 
 from __future__ import annotations
@@ -61,3 +64,21 @@ class MapEncoder(nn.Module):
         if not self.coords or weight.shape[1] != self.in_channels:
             raise ValueError(f"{key} of {tuple(weight.shape)} is not a coordinate-free first conv of this encoder")
         return {**state, key: torch.cat([weight, weight.new_zeros(weight.shape[0], 2, *weight.shape[2:])], 1)}
+
+
+class RouteEncoder(nn.Module):
+    """Route points [B, P, 2] (car frame, metres) -> features [B, out_channels]."""
+
+    SCALE = 20.0  # metres to a unit input: the points reach some 40 m ahead
+
+    def __init__(self, points: int, hidden: int = 128, out_channels: int = 64):
+        super().__init__()
+        self.points = points
+        self.out_channels = out_channels
+        self.mlp = nn.Sequential(nn.Linear(2 * points, hidden), nn.ReLU(inplace=True),
+                                 nn.Linear(hidden, out_channels), nn.ReLU(inplace=True))
+
+    def forward(self, route: torch.Tensor) -> torch.Tensor:
+        if route.dim() != 3 or route.shape[1:] != (self.points, 2):
+            raise ValueError(f"route points must be [B, {self.points}, 2], got {tuple(route.shape)}")
+        return self.mlp(route.flatten(1) / self.SCALE)

@@ -213,18 +213,25 @@ def policy_loss(out: PolicyOutput, y: torch.Tensor, config: TrainConfig) -> torc
 
 
 def run_policy(model: torch.nn.Module, batch: dict, uses_map: bool, device: torch.device) -> PolicyOutput:
-    """The model's output on a collated batch (the route map passed only to map policies)."""
-    route_map = batch["map"].to(device) if uses_map else None
-    if uses_map and route_map is None:
+    """The model's output on a collated batch (the route map, and the route points where the
+    samples have them, passed only to map policies)."""
+    lidar = batch["lidar"].to(device)
+    if not uses_map:
+        return model(lidar, None)
+    if "map" not in batch:
         raise ValueError("the policy takes route maps but the samples have none (drives without map.osm/route.json)")
-    return model(batch["lidar"].to(device), route_map)
+    if "route" not in batch:
+        return model(lidar, batch["map"].to(device))
+    return model(lidar, batch["map"].to(device), batch["route"].to(device))
 
 
 def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
-    """The policy a run trains: the config's kind, K and spacing of the cache's labels."""
+    """The policy a run trains: the config's kind, K and spacing of the cache's labels, and the
+    route points of its maps (a map policy reads them where the cache has them)."""
     return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
                         spacing=prepare.labels.spacing, hidden=config.hidden,
-                        max_points=config.max_points, map_coords=config.map_coords)
+                        max_points=config.max_points, map_coords=config.map_coords,
+                        route_points=prepare.map.route_points if config.map else 0)
 
 
 # ---------------------------------------------------------------------------- the trainer
@@ -281,13 +288,18 @@ class Trainer:
 
     def _start_from(self, path: str) -> None:
         """Load a trained policy's weights (config.init); its policy must be this run's, or the same
-        without the map encoder's coordinate channels, which then start with zero weights."""
+        without the map encoder's coordinate channels or the route points, whose inputs then start
+        with zero weights (the run starts from the init's function)."""
         record = read_checkpoint(path)
         init, state = PolicyConfig.from_dict(record["policy_config"]), record["state_dict"]
-        widen = self.policy.config.map_coords and not init.map_coords
-        if widen and replace(init, map_coords=True) == self.policy.config:
-            state = self.policy.map_encoder.widen_for_coords(state, "map_encoder.")
-        elif init != self.policy.config:
+        mine = self.policy.config
+        widened = replace(init, map_coords=init.map_coords or mine.map_coords, route_points=init.route_points or mine.route_points)
+        if widened == mine and init != mine:
+            if mine.map_coords and not init.map_coords:
+                state = self.policy.map_encoder.widen_for_coords(state, "map_encoder.")
+            if mine.route_points and not init.route_points:
+                state = self.policy.widen_for_route(state)
+        elif init != mine:
             raise ValueError(f"init checkpoint {path} holds another policy ({record['policy_config']}) "
                              f"than this run trains ({self.policy.config.to_dict()})")
         self.policy.load_state_dict(state)
