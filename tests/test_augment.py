@@ -117,6 +117,10 @@ def test_augmenter_moves_route_points_and_hides_them_with_the_route():
                 np.testing.assert_allclose(a["route"].numpy(), move_points(route.numpy(), angle, shift), atol=1e-5)
                 seen += 1
     assert hidden > 50 and seen > 300 and a["route"].dtype == torch.float32
+    assert a["map"][ROUTE_CHANNEL].max() == 255  # no stroke dropped by default
+    strokeless = Augmenter(0.2, np.arange(10.0), map_resolution=80 / 64, config=AugmentConfig(route_stroke_drop_p=1.0))
+    b = strokeless({**sample(1), "route": route}, np.random.default_rng(0))  # a turn: the points tell the route alone
+    assert b["map"][ROUTE_CHANNEL].max() == 0 and b["map"][0].max() == 255 and b["route"].abs().max() > 10
 
 
 def sample(maneuver: int, with_map: bool = True) -> dict:

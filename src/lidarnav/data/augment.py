@@ -14,7 +14,10 @@ For each sample, in the sensor frame (x forward, y left, z up):
   N(0, 3 m) in x and y (GPS position noise); then, on lane-stable frames only, black out the whole
   map with p = 0.25 and, independently, remove the route channel with p = 0.25 (on a turn the
   route is what decides the label, so it is never hidden there). The route points beside the
-  map (routemap.MapConfig.route_points) move with it and are zeroed with it.
+  map (routemap.MapConfig.route_points) move with it and are zeroed with it; with
+  `route_stroke_drop_p` > 0 (not the paper's) the image's route channel is removed on any frame
+  with that probability and the points kept, so that the route is told by the points alone and
+  a policy learns to read them.
 
 The points are re-voxelized after the transform, at the cache's voxel size.
 """
@@ -46,6 +49,7 @@ class AugmentConfig:
     map_rotation_std: float = math.pi / 20
     map_blackout_p: float = 0.25
     route_drop_p: float = 0.25
+    route_stroke_drop_p: float = 0.0
 
 
 def yaw_correction(delta: float, offsets: np.ndarray, return_distance: float = 20.0) -> np.ndarray:
@@ -156,9 +160,11 @@ class Augmenter:
                     image[:] = 0
                 if drop_route:
                     image[ROUTE_CHANNEL] = 0
-            out["map"] = torch.as_tensor(image)
             if "route" in sample:
                 hidden = int(sample["maneuver"]) == LANE_STABLE and (blackout or drop_route)
                 out["route"] = torch.zeros_like(sample["route"]) if hidden else torch.as_tensor(
                     move_points(np.asarray(sample["route"]), angle, (shift[0], shift[1] - lateral)), dtype=torch.float32)
+                if rng.random() < cfg.route_stroke_drop_p:
+                    image[ROUTE_CHANNEL] = 0
+            out["map"] = torch.as_tensor(image)
         return out

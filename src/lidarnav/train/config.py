@@ -52,7 +52,9 @@ class TrainConfig(PlainConfig):
     teaches stronger heading and centring gains). map_shift_m and map_yaw_deg: the standard
     deviations of the map's position (m per axis) and heading noise (the paper's N(0, 3 m) and
     pi/20); drives whose logged GPS already has a receiver's error need less than the paper's
-    on top, and the INS heading is good to a fraction of a degree. init: a policy checkpoint whose weights start
+    on top, and the INS heading is good to a fraction of a degree. route_stroke_drop: on samples
+    with route points, the probability that the image's route channel is removed and the points
+    kept (not the paper's; data/augment.py). init: a policy checkpoint whose weights start
     the run (fine-tuning; its policy must be the one the run trains). turn_share in (0, 1) makes
     that share of the max_samples frames turn frames (junctions, about a quarter of a drive's
     frames; not the paper's), each group evenly spaced; 0 keeps the drives' own mix.
@@ -75,6 +77,7 @@ class TrainConfig(PlainConfig):
     return_m: float = 20.0
     map_shift_m: float = 3.0
     map_yaw_deg: float = 9.0
+    route_stroke_drop: float = 0.0
     max_samples: int = 0
     turn_share: float = 0.0
     resample: bool = True
@@ -125,8 +128,8 @@ class TrainConfig(PlainConfig):
             problems.append("lr and voxel_size must be > 0; weight_decay and grad_clip >= 0")
         if not 0 <= self.max_yaw_deg <= 90 or not 0 <= self.max_shift_m <= 5 or not self.return_m > 0:
             problems.append("max_yaw_deg must be in [0, 90], max_shift_m in [0, 5] and return_m > 0")
-        if self.map_shift_m < 0 or not 0 <= self.map_yaw_deg <= 90:
-            problems.append("map_shift_m must be >= 0 and map_yaw_deg in [0, 90]")
+        if self.map_shift_m < 0 or not 0 <= self.map_yaw_deg <= 90 or not 0 <= self.route_stroke_drop <= 1:
+            problems.append("map_shift_m must be >= 0, map_yaw_deg in [0, 90] and route_stroke_drop in [0, 1]")
         if min(self.max_samples, self.val_max_samples, self.workers, self.threads) < 0:
             problems.append("sample limits, workers and threads must be >= 0")
         if not 0 <= self.turn_share < 1 or (self.turn_share and not self.max_samples):

@@ -253,7 +253,8 @@ class Trainer:
         if config.augment:
             augment = AugmentConfig(max_yaw=math.radians(config.max_yaw_deg) if config.rotation_aug else 0.0,
                                     max_shift=config.max_shift_m, return_distance=config.return_m,
-                                    map_shift_std=config.map_shift_m, map_rotation_std=math.radians(config.map_yaw_deg))
+                                    map_shift_std=config.map_shift_m, map_rotation_std=math.radians(config.map_yaw_deg),
+                                    route_stroke_drop_p=config.route_stroke_drop)
         self.train_set, self.train_caches, self.prepare, self.sampler = open_samples(
             data, config, augment, config.max_samples, config.turn_share, ctx.rank, ctx.world_size)
         val_set, self.val_caches, val_prepare, val_frames = open_samples(val, config, None, config.val_max_samples)
