@@ -200,7 +200,9 @@ class KernelMap:
         return self.num_pairs * in_channels * out_channels
 
     def transposed(self) -> "KernelMap":
-        """The map of the transposed convolution (the same pairs, in and out swapped); cached."""
+        """The map of the transposed convolution (the same pairs, in and out swapped); cached. The
+        two maps refer to each other, a cycle that only the cyclic collector frees (training
+        collects every few steps: train.trainer.TRIM_EVERY)."""
         if self._transposed is None:
             kv = self.kernel_volume
             if self.mirrored:  # input i feeds output o at offset k exactly when o reads i at k^3 - 1 - k

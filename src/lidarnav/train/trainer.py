@@ -24,6 +24,7 @@ import argparse
 import ctypes
 import ctypes.util
 import functools
+import gc
 import json
 import math
 import os
@@ -57,8 +58,12 @@ CONFIG_FILE = "config.json"
 _MACHINERY = {"workers", "threads", "log_every"}
 # Every batch's sparse tensors have other sizes, and glibc's malloc keeps the freed blocks of one
 # step in pieces the next cannot reuse: a CPU run's heap grew by about 30 MB a batch, to 8 GB.
-# Handing the free blocks back every 10 steps holds it at 1.5-3 GB within the noise of the step
-# time (every step: 30 % slower; benchmarks/train.py --memory). The weights are the same to the bit.
+# And each backward pairs a kernel map with its transpose, which refer to each other (sparse.kmap:
+# each builds its views lazily from the other's), a cycle only Python's cyclic collector frees;
+# holding large tensors in few Python objects, such cycles seldom trigger it, and over an epoch
+# of the 40-drive caches the heap still grew to 8-10 GB. Collecting them and handing the free
+# blocks back every 10 steps holds it flat within the noise of the step time (every step: 30 %
+# slower; benchmarks/train.py --memory). The weights are the same to the bit.
 TRIM_EVERY = 10
 
 
@@ -72,7 +77,9 @@ def _malloc_trim():
 
 
 def release_freed_memory() -> None:
-    """Return the heap's free blocks to the system (glibc; a no-op elsewhere)."""
+    """Free what only reference cycles keep (gc.collect) and return the heap's free blocks to the
+    system (glibc; elsewhere the collection only)."""
+    gc.collect()
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
