@@ -152,18 +152,18 @@ class Augmenter:
             if self.map_resolution is None:
                 raise ValueError("a sample has a map but the Augmenter was given no map_resolution")
             angle = delta + rng.normal(0.0, cfg.map_rotation_std)
-            shift = rng.normal(0.0, cfg.map_shift_std, size=2)
-            image = warp_map(np.asarray(sample["map"]), angle, (shift[0], shift[1] - lateral), self.map_resolution)
-            blackout, drop_route = rng.random(2) < (cfg.map_blackout_p, cfg.route_drop_p)
-            if int(sample["maneuver"]) == LANE_STABLE:
-                if blackout:
-                    image[:] = 0
-                if drop_route:
-                    image[ROUTE_CHANNEL] = 0
+            noise = rng.normal(0.0, cfg.map_shift_std, size=2)
+            shift = (noise[0], noise[1] - lateral)
+            image = warp_map(np.asarray(sample["map"]), angle, shift, self.map_resolution)
+            lane_stable = int(sample["maneuver"]) == LANE_STABLE
+            blackout, drop_route = lane_stable & (rng.random(2) < (cfg.map_blackout_p, cfg.route_drop_p))
+            if blackout:
+                image[:] = 0
+            if drop_route:
+                image[ROUTE_CHANNEL] = 0
             if "route" in sample:
-                hidden = int(sample["maneuver"]) == LANE_STABLE and (blackout or drop_route)
-                out["route"] = torch.zeros_like(sample["route"]) if hidden else torch.as_tensor(
-                    move_points(np.asarray(sample["route"]), angle, (shift[0], shift[1] - lateral)), dtype=torch.float32)
+                out["route"] = torch.zeros_like(sample["route"]) if blackout or drop_route else torch.as_tensor(
+                    move_points(np.asarray(sample["route"]), angle, shift), dtype=torch.float32)
                 if rng.random() < cfg.route_stroke_drop_p:
                     image[ROUTE_CHANNEL] = 0
             out["map"] = torch.as_tensor(image)
