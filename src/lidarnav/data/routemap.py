@@ -234,6 +234,13 @@ def _fade(image: np.ndarray, route: np.ndarray, position: np.ndarray, yaw: float
     image[rows, cols] = np.rint(np.where(near, fill[None, :], 0.0).max(axis=1)).astype(np.uint8)
 
 
+def _pose(position: np.ndarray, yaw: float) -> np.ndarray | None:
+    """The position as float64 [2], or None where it or the heading is not finite (a frame
+    without GPS: no map, no route points)."""
+    p = np.asarray(position, dtype=np.float64)
+    return p if np.isfinite(p).all() and np.isfinite(yaw) else None
+
+
 class RouteMapper:
     """Route maps for the frames of a drive: its map.osm, route.json and logged GPS and yaw."""
 
@@ -274,8 +281,8 @@ class RouteMapper:
         position or heading gets a black map, as when GPS is lost.
         """
         config = config or self.config
-        p = np.asarray(position, dtype=np.float64)
-        if not (np.isfinite(p).all() and np.isfinite(yaw)):
+        p = _pose(position, yaw)
+        if p is None:
             return np.zeros((2, config.size, config.size), dtype=np.uint8)
         cut = progress - behind
         route = np.concatenate([[point_at(self.route, self._arc, cut)], self.route[self._arc > cut]])
@@ -288,8 +295,8 @@ class RouteMapper:
         car at `position` facing `yaw` (x forward, y left, m); config as in `render_frame`. All
         zeros without a position or heading, as the map is black then."""
         config = config or self.config
-        p = np.asarray(position, dtype=np.float64)
-        if not (np.isfinite(p).all() and np.isfinite(yaw)):
+        p = _pose(position, yaw)
+        if p is None:
             return np.zeros((config.route_points, 2), np.float32)
         points = point_at(self.route, self._arc, progress + config.route_step * np.arange(config.route_points))
         return np.stack(to_car_frame(points.reshape(-1, 2), p, float(yaw)), axis=1).astype(np.float32)
