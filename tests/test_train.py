@@ -218,6 +218,24 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
         config.with_overrides(["map_shift_m=-1"])
 
 
+def test_init_encoder_starts_the_lidar_encoder_alone_from_a_trained_policy(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=1"])
+    Trainer(config, [train], [val], tmp_path / "base", progress=False).fit()
+    base = _weights(tmp_path / "base" / BEST_FILE)
+    untrained = Trainer(config, [train], [val], tmp_path / "fresh", progress=False).policy.state_dict()
+    started = Trainer(config.with_overrides([f"init_encoder={tmp_path / 'base' / BEST_FILE}"]), [train], [val],
+                      tmp_path / "started", progress=False).policy.state_dict()
+    for key, value in started.items():  # the encoder is the trained one, the rest as a fresh run builds it
+        assert torch.equal(value, base[key] if key.startswith("encoder.") else untrained[key]), key
+    assert not all(torch.equal(base[k], untrained[k]) for k in base if k.startswith("encoder."))
+    with pytest.raises(ValueError, match="another encoder"):
+        Trainer(config.with_overrides([f"init_encoder={tmp_path / 'base' / BEST_FILE}", "backbone=pointnet"]),
+                [train], [val], tmp_path / "other", progress=False)
+    with pytest.raises(ValueError, match="exclude each other"):
+        config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", f"init_encoder={tmp_path / 'base' / BEST_FILE}"])
+
+
 def test_map_coords_fine_tune_from_a_map_policy_without_them_starts_as_the_same_function(caches, tmp_path):
     train, val = caches
     config = TINY.with_overrides(["epochs=1"])

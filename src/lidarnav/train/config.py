@@ -9,6 +9,7 @@ here. Every variant of the paper is a field:
     return_m=12 (labels of rotated/shifted samples return to the centre line within 12 m)
     map_shift_m=0 map_yaw_deg=0.5 (map noise on top of the drives' own GPS error)
     init=CKPT (start from a trained policy)
+    init_encoder=CKPT (start the LiDAR encoder from a trained policy's, the rest fresh)
     max_points=2048 (PointNet reads at most that many points of a scan; 0: all)
     map_coords=true (the map encoder also reads its pixels' coordinates; not the paper's)
 
@@ -55,7 +56,10 @@ class TrainConfig(PlainConfig):
     on top, and the INS heading is good to a fraction of a degree. route_stroke_drop: on samples
     with route points, the probability that the image's route channel is removed and the points
     kept (not the paper's; data/augment.py). init: a policy checkpoint whose weights start
-    the run (fine-tuning; its policy must be the one the run trains). turn_share in (0, 1) makes
+    the run (fine-tuning; its policy must be the one the run trains). init_encoder: a policy
+    checkpoint whose LiDAR encoder alone starts the run, the map and route encoders and the head
+    starting fresh (a policy for new map inputs that keeps the trained LiDAR features; its
+    encoder must be the run's). turn_share in (0, 1) makes
     that share of the max_samples frames turn frames (junctions, about a quarter of a drive's
     frames; not the paper's), each group evenly spaced; 0 keeps the drives' own mix.
     """
@@ -83,6 +87,7 @@ class TrainConfig(PlainConfig):
     resample: bool = True
     # the optimisation
     init: str = ""
+    init_encoder: str = ""
     epochs: int = 250
     batch_size: int = 64
     lr: float = 3e-3
@@ -134,6 +139,8 @@ class TrainConfig(PlainConfig):
             problems.append("sample limits, workers and threads must be >= 0")
         if not 0 <= self.turn_share < 1 or (self.turn_share and not self.max_samples):
             problems.append("turn_share must be in [0, 1) and needs max_samples > 0")
+        if self.init and self.init_encoder:
+            problems.append("init and init_encoder exclude each other")
         if problems:
             raise ValueError("invalid TrainConfig: " + "; ".join(problems))
 

@@ -272,6 +272,8 @@ class Trainer:
         self.policy = Policy(policy_config(config, self.prepare))
         if config.init:
             self._start_from(config.init)
+        if config.init_encoder:
+            self._start_encoder_from(config.init_encoder)
         self.model = distributed.wrap(self.policy, ctx)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=config.lr, betas=config.betas,
                                           weight_decay=config.weight_decay)
@@ -311,6 +313,16 @@ class Trainer:
             raise ValueError(f"init checkpoint {path} holds another policy ({record['policy_config']}) "
                              f"than this run trains ({self.policy.config.to_dict()})")
         self.policy.load_state_dict(state)
+
+    def _start_encoder_from(self, path: str) -> None:
+        """Load a trained policy's LiDAR encoder (config.init_encoder); the rest stays as built."""
+        record = read_checkpoint(path)
+        init, mine = PolicyConfig.from_dict(record["policy_config"]), self.policy.config
+        if (init.backbone, init.in_channels, init.max_points) != (mine.backbone, mine.in_channels, mine.max_points):
+            raise ValueError(f"init_encoder checkpoint {path} holds another encoder ({init.backbone}, "
+                             f"{init.in_channels} channels) than this run trains ({mine.backbone}, {mine.in_channels})")
+        prefix = "encoder."
+        self.policy.encoder.load_state_dict({k[len(prefix):]: v for k, v in record["state_dict"].items() if k.startswith(prefix)})
 
     def _resume(self) -> None:
         path = self.out / RESUME_FILE
