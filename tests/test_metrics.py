@@ -121,6 +121,12 @@ def test_suite_tables_print_every_suite_driven_and_the_turn_ins_of_shadow_runs()
     only = suite_tables([tour])
     assert "Success per maneuver" in only and "| p | 0.00 (1) | 0.00 (1) |" in only
     assert "Success per node" in only and "tighter (deg)" not in only
+    assert "| p | 4 left 1 / 1 |" in only
+    passed = dict(corner, success=True)
+    lost = suite_tables([dict(tour, junctions=[corner, passed, dict(passed, node=9, maneuver="right"),
+                                               dict(corner, node=2, maneuver="straight")]),
+                         dict(tour, controller="q", junctions=[passed])])
+    assert "| p | 2 straight 1 / 1, 4 left 1 / 2 |" in lost and "| q | none |" in lost
     assert "tighter (deg)" in suite_tables([tour, dict(tour, controller="p (beside the expert)", shadow=True)])
 
 

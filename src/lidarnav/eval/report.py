@@ -75,7 +75,8 @@ def _rate(successes: list[bool]) -> str:
 
 
 def intersection_tables(results: list[dict]) -> str:
-    """Intersection success per maneuver and per intersection (node of the test track)."""
+    """Intersection success per maneuver and per intersection (node of the test track), and the
+    corners (node and maneuver) whose passages were lost."""
     groups = _groups(results, "intersections", ("controller",))
     out = []
     for key in ("maneuver", "node"):
@@ -87,6 +88,15 @@ def intersection_tables(results: list[dict]) -> str:
                         + [_rate([j["success"] for j in passes if j[key] == n]) for n in names])
         out.append(f"Success per {key} (rate and passages):\n\n"
                    + _table(["controller", "all"] + [str(n) for n in names], rows))
+    rows = []
+    for (ctrl,), group in sorted(groups.items()):
+        corners: dict[tuple, list[bool]] = defaultdict(list)
+        for j in (j for r in group for j in r["junctions"]):
+            corners[j["node"], j["maneuver"]].append(j["success"])
+        lost = [f"{node} {maneuver} {passes.count(False)} / {len(passes)}"
+                for (node, maneuver), passes in sorted(corners.items()) if not all(passes)]
+        rows.append([ctrl, ", ".join(lost) or "none"])
+    out.append("Lost passages per corner (node, maneuver: lost / passages):\n\n" + _table(["controller", "lost"], rows))
     return "\n\n".join(out)
 
 
