@@ -194,6 +194,26 @@ def test_state_dict_loads_into_a_policy_built_from_its_config():
         torch.testing.assert_close(policy.eval()(x).x, again.eval()(x).x)
 
 
+def test_map_grid_keeps_the_convs_resolution_in_the_pooled_features():
+    image = torch.zeros(2, 2, 64, 64)
+    image[0, 1, 8:16, 40:48] = 1.0  # a route patch in one 10 m cell of an 80 m map
+    for grid, size in ((4, 4), (8, 8), (16, 16)):
+        encoder = MapEncoder(grid=grid).eval()
+        assert encoder.convs(image).shape[-2:] == (size, size)  # the pool averages no cells together
+        assert encoder(image).shape == (2, 64) and encoder.fc[0].in_features == 32 * grid * grid
+    coarse, fine = MapEncoder(grid=4), MapEncoder(grid=8)
+    assert sum(c.stride == (2, 2) for c in coarse.convs if isinstance(c, torch.nn.Conv2d)) == 4
+    assert [c.stride for c in fine.convs if isinstance(c, torch.nn.Conv2d)][-1] == (1, 1)
+    policy = Policy(PolicyConfig(map=True, map_grid=8)).eval()
+    with torch.no_grad():
+        assert policy(_batch(_scan(9)), _maps(1)).x.shape == (1, 10)
+    for grid in (2, 6, 64):
+        with pytest.raises(ValueError, match="grid must be"):
+            MapEncoder(grid=grid)
+    with pytest.raises(ValueError, match="need a policy with a map"):
+        PolicyConfig(map=False, map_grid=8)
+
+
 def test_bad_inputs_raise():
     with_map, lidar_only = _policy("fastlidarnet", map=True), _policy("fastlidarnet", map=False)
     x = _batch(_scan(9))

@@ -6,6 +6,10 @@ image each time; the last feature map is pooled to a fixed 4 x 4 grid and flatte
 road or the route lies (ahead, left, right) survives into the features: a global pool would keep
 only how much road there is. Any image of at least 16 px a side works.
 
+`grid` > 4 (8, 16: not the paper's) pools to that many cells a side instead, each doubling
+keeping one more of the last convs at stride 1, so that the cells hold what the convs resolved
+(the default's 64 px over 80 m ends in cells of 20 m; grid 8 gives 10 m).
+
 With `coords` the first conv also reads two channels of the pixels' own coordinates (x and y in
 [-1, 1], CoordConv: Liu et al., NeurIPS 2018), so that how far ahead a corner lies is an input
 the convolutions can pass on directly rather than infer from where the padding is.
@@ -28,26 +32,31 @@ class MapEncoder(nn.Module):
     """Route image [B, in_channels, H, W] -> features [B, out_channels]."""
 
     def __init__(self, in_channels: int = 2, widths: Sequence[int] = (16, 32, 32, 32), out_channels: int = 64,
-                 coords: bool = False):
+                 coords: bool = False, grid: int = GRID):
         super().__init__()
+        unstrided = (grid // GRID).bit_length() - 1
+        if grid < GRID or grid != GRID << unstrided or unstrided >= len(widths):
+            raise ValueError(f"grid must be {GRID} times a power of two below {GRID << len(widths)}, got {grid}")
         layers: list[nn.Module] = []
         cin = in_channels + (2 if coords else 0)
-        for width in widths:
-            layers += [nn.Conv2d(cin, width, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
+        for i, width in enumerate(widths):
+            stride = 1 if i >= len(widths) - unstrided else 2
+            layers += [nn.Conv2d(cin, width, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(width), nn.ReLU(inplace=True)]
             cin = width
         self.convs = nn.Sequential(*layers)
-        self.pool = nn.AdaptiveAvgPool2d(GRID)
-        self.fc = nn.Sequential(nn.Linear(cin * GRID * GRID, out_channels), nn.ReLU(inplace=True))
+        self.pool = nn.AdaptiveAvgPool2d(grid)
+        self.fc = nn.Sequential(nn.Linear(cin * grid * grid, out_channels), nn.ReLU(inplace=True))
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.coords = coords
-        self.min_size = 2 ** len(widths)
+        self.grid = grid
+        self.min_size = max(2 ** (len(widths) - unstrided), grid)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         if image.dim() != 4 or image.shape[1] != self.in_channels:
             raise ValueError(f"route map must be [B, {self.in_channels}, H, W], got {tuple(image.shape)}")
-        if min(image.shape[2:]) < max(self.min_size, GRID):
-            raise ValueError(f"route map of {tuple(image.shape[2:])} px is too small; need >= {max(self.min_size, GRID)} a side")
+        if min(image.shape[2:]) < self.min_size:
+            raise ValueError(f"route map of {tuple(image.shape[2:])} px is too small; need >= {self.min_size} a side")
         if self.coords:
             b, _, h, w = image.shape
             y, x = torch.meshgrid(torch.linspace(-1, 1, h, dtype=image.dtype, device=image.device),

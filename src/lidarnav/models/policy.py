@@ -42,6 +42,7 @@ class PolicyConfig(PlainConfig):
     the route image (roads, route: 2); `hidden` the fully connected widths of the head;
     `max_points` > 0 caps the points of each scan PointNet reads (see `PointNetEncoder`);
     `map_coords` gives the map encoder its pixels' coordinates as two more channels (see `MapEncoder`);
+    `map_grid` the cells a side of the map encoder's pooled features (see `MapEncoder`);
     `route_points` > 0 also reads the route ahead as that many points (see `RouteEncoder`; the
     cache's MapConfig.route_points).
     """
@@ -56,6 +57,7 @@ class PolicyConfig(PlainConfig):
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
     map_coords: bool = False
+    map_grid: int = 4
     route_points: int = 0
 
     def __post_init__(self) -> None:
@@ -68,8 +70,8 @@ class PolicyConfig(PlainConfig):
         if self.max_points and self.backbone != "pointnet" or self.max_points < 0:
             raise ValueError(f"max_points (>= 0) applies to the pointnet backbone only, got {self.max_points} "
                              f"for {self.backbone!r}")
-        if (self.map_coords or self.route_points) and not self.map:
-            raise ValueError("map_coords and route_points need a policy with a map (map=True)")
+        if (self.map_coords or self.route_points or self.map_grid != 4) and not self.map:
+            raise ValueError("map_coords, map_grid and route_points need a policy with a map (map=True)")
         if self.route_points < 0:
             raise ValueError(f"route_points must be >= 0, got {self.route_points}")
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
@@ -83,7 +85,7 @@ class Policy(nn.Module):
         self.config = config
         options = {"max_points": config.max_points} if config.max_points else {}
         self.encoder = BACKBONES[config.backbone](in_channels=config.in_channels, **options)
-        self.map_encoder = MapEncoder(config.map_channels, coords=config.map_coords) if config.map else None
+        self.map_encoder = MapEncoder(config.map_channels, coords=config.map_coords, grid=config.map_grid) if config.map else None
         self.route_encoder = RouteEncoder(config.route_points) if config.route_points else None
         features = sum(m.out_channels for m in (self.encoder, self.map_encoder, self.route_encoder) if m is not None)
         self.head = ControlHead(features, config.k, config.head, config.hidden)

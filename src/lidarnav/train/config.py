@@ -12,6 +12,7 @@ here. Every variant of the paper is a field:
     init_encoder=CKPT (start the LiDAR encoder from a trained policy's, the rest fresh)
     max_points=2048 (PointNet reads at most that many points of a scan; 0: all)
     map_coords=true (the map encoder also reads its pixels' coordinates; not the paper's)
+    map_grid=8 (the map encoder pools to 8 x 8 cells, its last conv unstrided; not the paper's)
 
 `with_overrides(["lr=1e-3", "epochs=5"])` reads `key=value` pairs (values as JSON, else as
 strings; tuples as JSON lists or comma lists). `lidarnav train --config cpu --print-config`
@@ -71,6 +72,7 @@ class TrainConfig(PlainConfig):
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
     map_coords: bool = False
+    map_grid: int = 4
     # the samples
     voxel_size: float = 0.2
     maneuvers: tuple[str, ...] = ()

@@ -237,7 +237,7 @@ def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
     route points of its maps (a map policy reads them where the cache has them)."""
     return PolicyConfig(backbone=config.backbone, map=config.map, head=config.head, k=prepare.labels.k,
                         spacing=prepare.labels.spacing, hidden=config.hidden,
-                        max_points=config.max_points, map_coords=config.map_coords,
+                        max_points=config.max_points, map_coords=config.map_coords, map_grid=config.map_grid,
                         route_points=prepare.map.route_points if config.map else 0)
 
 
