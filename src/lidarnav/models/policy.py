@@ -26,7 +26,7 @@ from lidarnav.plain import PlainConfig
 
 from .fastlidarnet import FastLiDARNetBackbone
 from .heads import HEAD_KINDS, ControlHead, HeadKind, PolicyOutput
-from .mapnet import MapEncoder, RouteEncoder
+from .mapnet import GRID, MapEncoder, RouteEncoder
 from .minknet import MinkNetBackbone
 from .pointnet import PointNetEncoder
 
@@ -57,7 +57,7 @@ class PolicyConfig(PlainConfig):
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
     map_coords: bool = False
-    map_grid: int = 4
+    map_grid: int = GRID
     route_points: int = 0
 
     def __post_init__(self) -> None:
@@ -70,7 +70,7 @@ class PolicyConfig(PlainConfig):
         if self.max_points and self.backbone != "pointnet" or self.max_points < 0:
             raise ValueError(f"max_points (>= 0) applies to the pointnet backbone only, got {self.max_points} "
                              f"for {self.backbone!r}")
-        if (self.map_coords or self.route_points or self.map_grid != 4) and not self.map:
+        if (self.map_coords or self.route_points or self.map_grid != GRID) and not self.map:
             raise ValueError("map_coords, map_grid and route_points need a policy with a map (map=True)")
         if self.route_points < 0:
             raise ValueError(f"route_points must be >= 0, got {self.route_points}")
