@@ -207,7 +207,7 @@ def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):
     assert all(c.augmenter.config.return_distance == 12.0 for c in tuned.train_caches)
     assert all(c.augmenter.config.map_shift_std == 0.5 for c in tuned.train_caches)
     assert all(c.augmenter.config.map_rotation_std == pytest.approx(math.radians(1)) for c in tuned.train_caches)
-    with pytest.raises(ValueError, match="another policy"):
+    with pytest.raises(ValueError, match="another policy .*head: hybrid there, deterministic here\\)"):
         Trainer(config.with_overrides([f"init={tmp_path / 'base' / BEST_FILE}", "head=deterministic"]),
                 [train], [val], tmp_path / "other", progress=False)
     with pytest.raises(ValueError, match="max_yaw_deg"):

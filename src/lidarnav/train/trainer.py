@@ -310,8 +310,10 @@ class Trainer:
             if mine.route_points and not init.route_points:
                 state = self.policy.widen_for_route(state)
         elif init != mine:
-            raise ValueError(f"init checkpoint {path} holds another policy ({record['policy_config']}) "
-                             f"than this run trains ({self.policy.config.to_dict()})")
+            theirs, ours = init.to_dict(), mine.to_dict()
+            differ = ", ".join(f"{k}: {theirs[k]} there, {ours[k]} here" for k in ours if theirs[k] != ours[k])
+            raise ValueError(f"init checkpoint {path} holds another policy than this run trains ({differ}); "
+                             "set the run's fields to the checkpoint's")
         self.policy.load_state_dict(state)
 
     def _start_encoder_from(self, path: str) -> None:
