@@ -12,7 +12,8 @@ from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
 from lidarnav.data.routemap import MapConfig, RouteMapper
 from lidarnav.deploy import GpsFix, Odometry, Runtime
 from lidarnav.models import Policy, PolicyConfig, nig_from_raw
-from lidarnav.models.checkpoint import policy_record, save_checkpoint
+from lidarnav.cli import main as lidarnav_main
+from lidarnav.models.checkpoint import average_checkpoints, policy_record, read_checkpoint, save_checkpoint
 from lidarnav.sparse import global_avg_pool
 
 K = 4
@@ -224,6 +225,40 @@ def test_real_policy_and_checkpoint_round_trip(tmp_path):
     torch.save({"weights": 1}, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match="checkpoint"):
         Runtime(tmp_path / "bad.pt")
+
+
+def test_averaged_checkpoint_holds_the_mean_weights_and_deploys(tmp_path):
+    paths, states = [], []
+    for seed in (0, 1):
+        torch.manual_seed(seed)
+        policy = Policy(PolicyConfig(map=False, k=K, hidden=(32,)))
+        for bn in (m for m in policy.modules() if isinstance(m, nn.BatchNorm1d)):  # as training leaves them
+            nn.init.normal_(bn.weight, 1.0, 0.1)
+            nn.init.normal_(bn.bias)
+            bn.running_mean.normal_()
+            bn.running_var.uniform_(0.5, 2.0)
+            bn.num_batches_tracked.fill_(10 + seed)
+        paths.append(save_checkpoint(policy_record(policy, prepare_config=PREP.to_json()), tmp_path / f"p{seed}.pt"))
+        states.append({k: v.clone() for k, v in policy.state_dict().items()})
+    assert lidarnav_main(["average", *map(str, paths), "--out", str(tmp_path / "mean.pt")]) == 0
+    mean = read_checkpoint(tmp_path / "mean.pt")
+    for key, value in mean["state_dict"].items():
+        a, b = states[0][key], states[1][key]
+        expected = (a + b) / 2 if value.is_floating_point() else b
+        assert torch.equal(value, expected), key
+    assert all(not torch.equal(states[0][k], states[1][k]) for k in states[0])  # every entry is put to the test
+    assert [a["path"] for a in mean["averaged_from"]] == [str(p) for p in paths]
+    scan = _scan(np.random.default_rng(5))
+    assert math.isfinite(Runtime(tmp_path / "mean.pt").step(scan, Odometry(0.0, 8.0, 0.0)))
+    same = average_checkpoints([paths[0], paths[0]])["state_dict"]  # a policy averaged with itself is itself
+    assert all(torch.allclose(v.float(), states[0][k].float()) for k, v in same.items())
+    torch.manual_seed(0)
+    other = save_checkpoint(policy_record(Policy(PolicyConfig(map=False, k=K, hidden=(16,))),
+                                          prepare_config=PREP.to_json()), tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="another policy_config"):
+        average_checkpoints([paths[0], other])
+    with pytest.raises(ValueError, match="at least two"):
+        average_checkpoints([paths[0]])
 
 
 def test_map_is_placed_by_the_localiser_which_a_reset_keeps(tmp_path):

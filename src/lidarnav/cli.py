@@ -27,6 +27,7 @@ COMMANDS = [
     ("lidarnav.eval.commands", "add_demo"),
     ("lidarnav.eval.probe", "add_probe"),
     ("lidarnav.train.trainer", "add_train"),
+    ("lidarnav.models.checkpoint", "add_average"),
 ]
 
 
