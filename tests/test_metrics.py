@@ -64,6 +64,23 @@ def test_failure_tags_name_the_length_when_it_is_not_the_default():
     assert failure_tag(FaultConfig(kinds=("sector", "noise", "frozen", "blackout"))) == "every50m"
 
 
+def test_drive_seeds_take_a_count_or_a_range_that_goes_on_from_an_earlier_run():
+    from lidarnav.cli import build_parser
+    from lidarnav.eval.scenarios import suite_scenarios
+
+    def seeds(text):
+        return build_parser().parse_args(["drive", "--checkpoint", "x.pt", "--seeds", text]).seeds
+
+    assert [s.seed for s in suite_scenarios("intersections", seeds("3"), None)] == [0, 1, 2]
+    later = suite_scenarios("intersections", seeds("16-18"), None)
+    assert [s.seed for s in later] == [16, 17, 18] and later[0].name == "intersections-seed16"
+    assert {s.seed for s in suite_scenarios("recovery", seeds("4-5"), None)} == {4, 5}
+    assert [s.town for s in suite_scenarios("lane", seeds("4-5"), None)] == ["test-1", "test-2"]  # as seeds 4, 5 of 6
+    for bad in ("0", "5-3", "-2", "a-b", "2-"):
+        with pytest.raises(SystemExit):
+            seeds(bad)
+
+
 def test_turn_in_is_where_the_command_first_reaches_the_threshold_into_the_turn():
     s = np.arange(0.0, 100.0, 0.5)
     k = np.clip((s - 40.0) * 0.01, 0.0, 0.1)  # turns left from 40 m, reaches 0.05 1/m at 45 m

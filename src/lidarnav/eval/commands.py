@@ -30,7 +30,7 @@ from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
                                        run_episode)
 from lidarnav.eval.report import suite_tables, write_report
-from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, suite_scenarios
+from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, seed_range, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
@@ -304,6 +304,18 @@ def throughput_line(data: dict) -> str:
             f"worker(s): {t['realtime_factor']:.2f}x real time")
 
 
+def _seeds(text: str) -> int | range:
+    """`--seeds`: a count N, or A-B for the seeds A to B (more seeds of an evaluation already run)."""
+    first, dash, last = text.partition("-")
+    try:
+        seeds = range(int(first), int(last) + 1) if dash else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds are N or A-B, not {text!r}") from None
+    if len(seed_range(seeds)) == 0:
+        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
+    return seeds
+
+
 def _drive(args: argparse.Namespace) -> int:
     scenarios = [s for f in args.failures
                  for s in suite_scenarios(args.suite, args.seeds,
@@ -396,7 +408,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
                    help="frames each LiDAR failure lasts (default %(default)s)")
     p.add_argument("--failure-kinds", nargs="+", choices=FAULT_KINDS, default=list(FAULT_KINDS), metavar="KIND",
                    help=f"the failures drawn from ({', '.join(FAULT_KINDS)}; default all)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds per scenario (default %(default)s)")
+    p.add_argument("--seeds", type=_seeds, default=3, metavar="N|A-B",
+                   help="seeds per scenario: N for seeds 0 to N-1, A-B for seeds A to B (default %(default)s)")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",
                    help="the GPS fixes' slowly wandering error, m per axis (default %(default)s)")
     p.add_argument("--lane-m", type=float, default=500.0, help="metres per lane-stable run (default %(default)s)")

@@ -187,17 +187,22 @@ def failure_tag(faults: FaultConfig | None) -> str:
     return tag
 
 
-def lane_scenarios(seeds: int, faults: FaultConfig | None, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
+def seed_range(seeds: int | range) -> range:
+    """Seeds 0 .. seeds - 1 for a count, or the range itself (more seeds of an evaluation already run)."""
+    return range(seeds) if isinstance(seeds, int) else seeds
+
+
+def lane_scenarios(seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
     """Lane-stable runs, seed i on test town i % towns, with `faults` (None: no failures)."""
     loop = LoopConfig(faults=faults)
     tag = failure_tag(faults)
-    for seed in range(seeds):
+    for seed in seed_range(seeds):
         yield Scenario("lane", f"lane-{tag}-seed{seed}", f"test-{seed % towns}", seed, loop, distance_m=lane_m)
 
 
-def recovery_scenarios(seeds: int, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[Scenario]:
+def recovery_scenarios(seeds: int | range, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[Scenario]:
     """Recovery trials: each seed and angle, clockwise and counter-clockwise."""
-    for seed in range(seeds):
+    for seed in seed_range(seeds):
         for angle in angles_deg:
             for sign, direction in ((-1.0, "cw"), (1.0, "ccw")):
                 yield Scenario("recovery", f"recovery-{direction}-{angle:g}deg-seed{seed}",
@@ -205,14 +210,14 @@ def recovery_scenarios(seeds: int, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[S
                                duration_s=12.0, rotation=sign * math.radians(angle), straight_start=True)
 
 
-def intersection_scenarios(seeds: int, faults: FaultConfig | None = None) -> Iterator[Scenario]:
+def intersection_scenarios(seeds: int | range, faults: FaultConfig | None = None) -> Iterator[Scenario]:
     """The junction tour of the test track, once per seed (sensor noise differs)."""
     loop = LoopConfig(faults=faults)
-    for seed in range(seeds):
+    for seed in seed_range(seeds):
         yield Scenario("intersections", f"intersections-seed{seed}", "track", seed, loop, distance_m=math.inf)
 
 
-def suite_scenarios(suite: str, seeds: int, faults: FaultConfig | None, lane_m: float = 500.0) -> list[Scenario]:
+def suite_scenarios(suite: str, seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0) -> list[Scenario]:
     """The scenarios of one suite ("lane", "recovery", "intersections") or of "all"; recovery
     trials have no failures whatever `faults` says."""
     if suite == "all":
