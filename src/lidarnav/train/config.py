@@ -29,6 +29,7 @@ from pathlib import Path
 
 from lidarnav.data.drive import MANEUVERS
 from lidarnav.data.faults import SCAN_FAULT_KINDS
+from lidarnav.models.mapnet import GRID
 from lidarnav.models.policy import BACKBONES
 from lidarnav.models.heads import HEAD_KINDS
 from lidarnav.plain import PlainConfig
@@ -72,7 +73,7 @@ class TrainConfig(PlainConfig):
     hidden: tuple[int, ...] = (256, 256)
     max_points: int = 0
     map_coords: bool = False
-    map_grid: int = 4
+    map_grid: int = GRID
     # the samples
     voxel_size: float = 0.2
     maneuvers: tuple[str, ...] = ()
