@@ -113,11 +113,11 @@ def average_checkpoints(paths: list[str | os.PathLike]) -> dict:
             if record[key] != last[key]:
                 raise ValueError(f"{path} has another {key} than {paths[-1]}: only the same policy on the "
                                  "same sample preparation can be averaged")
-    state = {k: torch.stack([r["state_dict"][k] for r in records]).mean(0) if v.is_floating_point() else v
-             for k, v in last["state_dict"].items()}
-    return {**{k: last[k] for k in ("format", "format_version", "prepare_config", "train_config")},
-            "code_version": code_version(), "policy_config": last["policy_config"], "state_dict": state,
-            "averaged_from": [{"path": str(p), "code_version": r["code_version"]} for p, r in zip(paths, records)]}
+    policy = Policy(PolicyConfig.from_dict(last["policy_config"]))
+    policy.load_state_dict({k: torch.stack([r["state_dict"][k] for r in records]).mean(0) if v.is_floating_point() else v
+                            for k, v in last["state_dict"].items()})
+    return policy_record(policy, last["prepare_config"], last["train_config"],
+                         averaged_from=[{"path": str(p), "code_version": r["code_version"]} for p, r in zip(paths, records)])
 
 
 def _average_command(args: argparse.Namespace) -> int:
