@@ -5,6 +5,7 @@ The runs are tiny (a handful of real KITTI scans at coarse voxels) so the whole 
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import shutil
@@ -26,8 +27,8 @@ from lidarnav.models.evidential import NIG
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.train.distributed import DistContext
 from lidarnav.train.config import TrainConfig, load_config, preset, preset_notes
-from lidarnav.train.trainer import (BEST_FILE, HISTORY_FILE, RESUME_FILE, FrameSampler, Trainer, auroc, open_samples,
-                                   policy_loss)
+from lidarnav.train.trainer import (BEST_FILE, HISTORY_FILE, RESUME_FILE, SWA_FILE, FrameSampler, Trainer, auroc,
+                                   open_samples, policy_loss, run_policy)
 
 from test_dataset import make_drive  # real KITTI scans with real OXTS as a drive
 
@@ -192,6 +193,44 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(caches, tmp_path):
     assert not all(torch.equal(v, a[k]) for k, v in fresh.policy.state_dict().items())
     with pytest.raises(ValueError, match="other settings"):
         Trainer(config.with_overrides(["lr=0.5"]), [train], [val], tmp_path / "b", progress=False)
+
+
+def test_swa_averages_the_last_epochs_and_recomputes_batchnorm(caches, tmp_path):
+    train, val = caches
+    config = TINY.with_overrides(["epochs=3", "swa_epochs=2", "swa_lr=2e-4", "map=false"])
+    trainer = Trainer(config, [train], [val], tmp_path / "run", progress=False)
+    steps = len(trainer.loader)
+    assert trainer.lr_at(0) == config.lr and trainer.lr_at(steps) == config.swa_lr == trainer.lr_at(3 * steps - 1)
+    assert trainer.lr_at(steps // 2) > config.swa_lr
+    ends = []
+    for _ in range(3):  # epoch by epoch, resumed each time: the running mean survives a restart
+        trainer = Trainer(config, [train], [val], tmp_path / "run", progress=False)
+        trainer.fit(max_epochs=1)
+        ends.append({k: v.clone() for k, v in trainer.policy.state_dict().items()})
+    policy, record = load_policy(tmp_path / "run" / SWA_FILE)
+    assert record["metrics"]["averaged_epochs"] == 2 and math.isfinite(record["metrics"]["val_mae_mean"])
+    swa = policy.state_dict()
+    params = dict(trainer.policy.named_parameters())
+    assert all(torch.allclose(swa[k], (ends[1][k] + ends[2][k]) / 2, atol=1e-7) for k in params)
+    assert not any(torch.equal(swa[k], ends[2][k]) for k in params if "weight" in k)
+
+    # the running statistics are the plain mean over one pass of training frames with the mean
+    # weights: each batch's feature mean at the first batch norm, taken by a hook
+    probe = copy.deepcopy(policy).train()  # train mode, as eval mode folds the norm into its conv
+    name, norm = next((n, m) for n, m in probe.named_modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm))
+    seen = []
+    norm.register_forward_hook(lambda m, inputs, out: seen.append(inputs[0].feats.mean(0)))
+    trainer.sampler.set_epoch(3)
+    for cache in trainer.train_caches:
+        cache.set_epoch(3)
+    with torch.no_grad():
+        for batch in trainer.loader:
+            run_policy(probe, batch, config.map, torch.device("cpu"))
+    assert len(seen) == steps
+    assert torch.allclose(swa[f"{name}.running_mean"], torch.stack(seen).mean(0), atol=1e-5)
+    assert not torch.allclose(swa[f"{name}.running_mean"], (ends[1][f"{name}.running_mean"] + ends[2][f"{name}.running_mean"]) / 2)
+    with pytest.raises(ValueError, match="swa_epochs"):
+        TINY.with_overrides(["swa_epochs=3"])  # more than epochs, and no swa_lr
 
 
 def test_fine_tuning_starts_from_the_init_checkpoint(caches, tmp_path):

@@ -61,7 +61,10 @@ class TrainConfig(PlainConfig):
     the run (fine-tuning; its policy must be the one the run trains). init_encoder: a policy
     checkpoint whose LiDAR encoder alone starts the run, the map and route encoders and the head
     starting fresh (a policy for new map inputs that keeps the trained LiDAR features; its
-    encoder must be the run's). turn_share in (0, 1) makes
+    encoder must be the run's). swa_epochs > 0 (stochastic weight averaging, Izmailov et al.
+    2018; not the paper's): the last that many epochs run at the constant learning rate swa_lr
+    (the cosine before them ends at swa_lr instead of 0) and the weights after each of them are
+    averaged into swa.pt, its batch-norm statistics recomputed on the training frames. turn_share in (0, 1) makes
     that share of the max_samples frames turn frames (junctions, about a quarter of a drive's
     frames; not the paper's), each group evenly spaced; 0 keeps the drives' own mix.
     """
@@ -101,6 +104,8 @@ class TrainConfig(PlainConfig):
     nll_weight: float = 1.0
     reg_weight: float = 1.0
     sigma: float = 1.0 / 15.0
+    swa_epochs: int = 0
+    swa_lr: float = 0.0
     seed: int = 0
     # validation on held-out drives
     val_max_samples: int = 0
@@ -142,6 +147,8 @@ class TrainConfig(PlainConfig):
             problems.append("sample limits, workers and threads must be >= 0")
         if not 0 <= self.turn_share < 1 or (self.turn_share and not self.max_samples):
             problems.append("turn_share must be in [0, 1) and needs max_samples > 0")
+        if self.swa_epochs < 0 or self.swa_epochs and not (self.swa_epochs <= self.epochs and 0 < self.swa_lr <= self.lr):
+            problems.append("swa_epochs must be in [0, epochs], with 0 < swa_lr <= lr when > 0")
         if self.init and self.init_encoder:
             problems.append("init and init_encoder exclude each other")
         if problems:

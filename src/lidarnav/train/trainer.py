@@ -12,6 +12,8 @@ frames, per failure kind and over all). RUN holds:
                    a rerun with the same --out resumes from it and ends with the same weights
                    as a run never stopped
     best.pt        the policy of the epoch with the lowest validation MAE (what deployment loads)
+    swa.pt         with swa_epochs: the mean of the weights after each of the last swa_epochs
+                   epochs, batch-norm statistics recomputed on training frames, validated
     history.json   the validation figures of every epoch;  config.json  the run's settings
     tb/            TensorBoard logs (train loss, lr, scans/s; validation figures)
 
@@ -52,6 +54,7 @@ from lidarnav.train.config import PRESETS, TrainConfig, load_config, preset_note
 
 RESUME_FILE = "last.pt"
 BEST_FILE = "best.pt"
+SWA_FILE = "swa.pt"
 HISTORY_FILE = "history.json"
 CONFIG_FILE = "config.json"
 # settings that do not change what is computed: a resumed run may change them
@@ -283,6 +286,7 @@ class Trainer:
         self.epoch = self.step = 0
         self.history: list[dict] = []
         self.best_mae = math.inf
+        self.swa = torch.optim.swa_utils.AveragedModel(self.policy) if config.swa_epochs else None
         self._resume()
 
     # -- state
@@ -292,8 +296,9 @@ class Trainer:
 
     def save(self) -> None:
         """Write the resume file (rank 0)."""
+        swa = {} if self.swa is None else {"swa": self.swa.state_dict()}
         save_checkpoint(self._record(epoch=self.epoch, step=self.step, optimizer=self.optimizer.state_dict(),
-                                     history=self.history, best_mae=self.best_mae, rng=torch.get_rng_state()),
+                                     history=self.history, best_mae=self.best_mae, rng=torch.get_rng_state(), **swa),
                         self.out / RESUME_FILE)
 
     def _start_from(self, path: str) -> None:
@@ -339,11 +344,18 @@ class Trainer:
         self.optimizer.load_state_dict(record["optimizer"])
         self.epoch, self.step = int(record["epoch"]), int(record["step"])
         self.history, self.best_mae = list(record["history"]), float(record["best_mae"])
+        if self.swa is not None:
+            self.swa.load_state_dict(record["swa"])
         torch.set_rng_state(record["rng"])
 
     def lr_at(self, step: int) -> float:
-        """Cosine decay from config.lr at step 0 to 0 after the last step."""
-        return self.config.lr * 0.5 * (1.0 + math.cos(math.pi * step / self.total_steps))
+        """Cosine decay from config.lr at step 0 to 0 after the last step; with swa_epochs, to
+        swa_lr at the first averaged epoch's start, and swa_lr from there on."""
+        cfg = self.config
+        decay_steps = (cfg.epochs - cfg.swa_epochs) * len(self.loader)
+        if step >= decay_steps:
+            return cfg.swa_lr
+        return cfg.swa_lr + (cfg.lr - cfg.swa_lr) * 0.5 * (1.0 + math.cos(math.pi * step / decay_steps))
 
     # -- loops
 
@@ -384,12 +396,12 @@ class Trainer:
         return total / max(count, 1)
 
     @torch.no_grad()
-    def _predict(self, dataset: Dataset) -> dict[str, np.ndarray]:
+    def _predict(self, policy: Policy, dataset: Dataset) -> dict[str, np.ndarray]:
         loader = DataLoader(dataset, batch_size=self.config.val_batch_size, shuffle=False, collate_fn=collate,
                             num_workers=self.config.workers)
         parts: dict[str, list] = {"x": [], "y": [], "loss": [], "var": [], "nll": []}
         for batch in loader:
-            out = run_policy(self.policy, batch, self.config.map, self.ctx.device)
+            out = run_policy(policy, batch, self.config.map, self.ctx.device)
             y = batch["y"].to(self.ctx.device)
             parts["x"].append(out.x.cpu())
             parts["y"].append(y.cpu())
@@ -399,18 +411,20 @@ class Trainer:
                 parts["nll"].append(nig_nll(y, *out.nig).cpu())
         return {k: torch.cat(v).numpy() if k != "loss" else np.array([float(t) for t in v]) for k, v in parts.items() if v}
 
-    def validate(self) -> dict:
-        """Validation figures on the held-out drives (see the module docstring)."""
-        self.policy.eval()
+    def validate(self, policy: Policy | None = None) -> dict:
+        """Validation figures of `policy` (default the one training) on the held-out drives (see
+        the module docstring)."""
+        policy = self.policy if policy is None else policy
+        policy.eval()
         try:
-            clean = self._predict(self.val_set)
+            clean = self._predict(policy, self.val_set)
             abs_err = np.abs(clean["x"] - clean["y"])
             result = {"val_mae": abs_err.mean(0).tolist(), "val_mae_mean": float(abs_err.mean()),
                       "val_loss": float(clean["loss"].sum() / len(clean["y"])), "val_frames": len(clean["y"])}
             if "var" in clean:
                 result["val_nll"] = float(clean["nll"].mean())
                 corrupted_set = CorruptedScans(self.val_set, self.config.val_faults, self.prepare, self.config.seed)
-                corrupted = self._predict(corrupted_set)
+                corrupted = self._predict(policy, corrupted_set)
                 score_clean, score_bad = clean["var"].mean(1), corrupted["var"].mean(1)
                 result["val_var_clean_median"] = float(np.median(score_clean))
                 result["val_var_corrupted_median"] = float(np.median(score_bad))
@@ -422,7 +436,37 @@ class Trainer:
                 result["val_mae_corrupted"] = float(np.abs(corrupted["x"] - corrupted["y"]).mean())
             return result
         finally:
-            self.policy.train()
+            policy.train()
+
+    @torch.no_grad()
+    def recompute_batchnorm(self, policy: Policy) -> None:
+        """Batch-norm running statistics of `policy` anew: the plain mean over one pass of this
+        process's next epoch of training frames (augmented as in training), as averaged weights
+        need (the mean of the members' statistics is not the statistics of the mean weights)."""
+        norms = [m for m in policy.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        momenta = [m.momentum for m in norms]
+        for m in norms:
+            m.reset_running_stats()
+            m.momentum = None  # cumulative mean over the pass
+        self.sampler.set_epoch(self.epoch)
+        for cache in self.train_caches:
+            cache.set_epoch(self.epoch)
+        policy.train()
+        for batch in tqdm(self.loader, desc="batch-norm statistics", unit="batch",
+                          disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True):
+            run_policy(policy, batch, self.config.map, self.ctx.device)
+        for m, momentum in zip(norms, momenta):
+            m.momentum = momentum
+
+    def write_swa(self) -> dict:
+        """The averaged policy (swa_epochs) with recomputed batch-norm statistics, validated, to
+        swa.pt; its validation figures."""
+        policy = self.swa.module
+        self.recompute_batchnorm(policy)
+        metrics = {"epoch": self.epoch, "averaged_epochs": int(self.swa.n_averaged), **self.validate(policy)}
+        save_checkpoint(policy_record(policy, self.prepare.to_json(), self.config.to_dict(), epoch=self.epoch,
+                                      metrics=metrics), self.out / SWA_FILE)
+        return metrics
 
     def fit(self, max_epochs: int | None = None) -> list[dict]:
         """Train until config.epochs, validating and checkpointing after every epoch; the history.
@@ -444,6 +488,8 @@ class Trainer:
                 train_loss = self.train_epoch(writer)
                 train_s = time.perf_counter() - start
                 self.epoch += 1
+                if self.swa is not None and self.epoch > cfg.epochs - cfg.swa_epochs:
+                    self.swa.update_parameters(self.policy)
                 if ctx.is_main:
                     metrics = {"epoch": self.epoch, "step": self.step, "train_loss": train_loss,
                                "train_scans_per_s": len(self.sampler) * ctx.world_size / train_s, **self.validate()}
@@ -460,6 +506,10 @@ class Trainer:
                     tqdm.write(f"epoch {self.epoch}: {shown}")
                 if ctx.world_size > 1:
                     torch.distributed.barrier()
+            if self.swa is not None and self.epoch == cfg.epochs and ctx.is_main and not (self.out / SWA_FILE).exists():
+                metrics = self.write_swa()
+                tqdm.write(f"swa of epochs {cfg.epochs - cfg.swa_epochs + 1}-{cfg.epochs}: "
+                           f"{ {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)} }")
         finally:
             if writer is not None:
                 writer.close()
