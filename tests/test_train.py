@@ -183,6 +183,9 @@ def test_killed_and_resumed_run_ends_with_the_same_weights(caches, tmp_path):
     first.fit(max_epochs=1)
     del first  # "killed" after epoch 1; a half-written file is left over
     (tmp_path / "b" / f".{RESUME_FILE}.tmp").write_bytes(b"half a checkpo")
+    record = read_checkpoint(tmp_path / "b" / RESUME_FILE)  # written before swa_epochs existed:
+    del record["train_config"]["swa_epochs"], record["train_config"]["swa_lr"]
+    save_checkpoint(record, tmp_path / "b" / RESUME_FILE)
     resumed = Trainer(config, [train], [val], tmp_path / "b", progress=False)
     assert resumed.epoch == 1
     resumed.fit()

@@ -336,7 +336,9 @@ class Trainer:
         if not path.exists():
             return
         record = read_checkpoint(path)
-        stored = {k: v for k, v in (record.get("train_config") or {}).items() if k not in _MACHINERY}
+        # a field added since the run started reads as its default, the behaviour from before it
+        stored = record.get("train_config")
+        stored = {k: v for k, v in TrainConfig.from_dict(stored).to_dict().items() if k not in _MACHINERY} if stored else None
         wanted = {k: v for k, v in self.config.to_dict().items() if k not in _MACHINERY}
         if stored != wanted or record.get("prepare_config") != self.prepare.to_json():
             raise ValueError(f"{self.out} holds a run with other settings or data; use a new --out to start afresh")
