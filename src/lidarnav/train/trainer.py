@@ -247,6 +247,11 @@ def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
 # ---------------------------------------------------------------------------- the trainer
 
 
+def _shown(metrics: dict) -> dict:
+    """The scalar figures of an epoch's metrics, rounded for the log line."""
+    return {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)}
+
+
 class Trainer:
     """One training run into folder `out` (see the module docstring); resumes from out/last.pt."""
 
@@ -350,6 +355,12 @@ class Trainer:
             self.swa.load_state_dict(record["swa"])
         torch.set_rng_state(record["rng"])
 
+    def _draw_frames(self) -> None:
+        """The loader's frames, order and augmentations for the current epoch."""
+        self.sampler.set_epoch(self.epoch)
+        for cache in self.train_caches:
+            cache.set_epoch(self.epoch)
+
     def lr_at(self, step: int) -> float:
         """Cosine decay from config.lr at step 0 to 0 after the last step; with swa_epochs, to
         swa_lr at the first averaged epoch's start, and swa_lr from there on."""
@@ -365,9 +376,7 @@ class Trainer:
         """One pass over the training samples; the mean training loss of this process."""
         cfg, ctx = self.config, self.ctx
         self.model.train()
-        self.sampler.set_epoch(self.epoch)
-        for cache in self.train_caches:
-            cache.set_epoch(self.epoch)
+        self._draw_frames()
         bar = tqdm(self.loader, desc=f"epoch {self.epoch + 1}/{cfg.epochs}", unit="batch",
                    disable=not (self.progress and ctx.is_main), dynamic_ncols=True)
         total, count, tick = 0.0, 0, time.perf_counter()
@@ -450,9 +459,7 @@ class Trainer:
         for m in norms:
             m.reset_running_stats()
             m.momentum = None  # cumulative mean over the pass
-        self.sampler.set_epoch(self.epoch)
-        for cache in self.train_caches:
-            cache.set_epoch(self.epoch)
+        self._draw_frames()
         policy.train()
         for batch in tqdm(self.loader, desc="batch-norm statistics", unit="batch",
                           disable=not (self.progress and self.ctx.is_main), dynamic_ncols=True):
@@ -504,14 +511,12 @@ class Trainer:
                         save_checkpoint(self._record(epoch=self.epoch, metrics=metrics), self.out / BEST_FILE)
                     self.save()
                     write_json(self.out / HISTORY_FILE, self.history)
-                    shown = {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)}
-                    tqdm.write(f"epoch {self.epoch}: {shown}")
+                    tqdm.write(f"epoch {self.epoch}: {_shown(metrics)}")
                 if ctx.world_size > 1:
                     torch.distributed.barrier()
             if self.swa is not None and self.epoch == cfg.epochs and ctx.is_main and not (self.out / SWA_FILE).exists():
                 metrics = self.write_swa()
-                tqdm.write(f"swa of epochs {cfg.epochs - cfg.swa_epochs + 1}-{cfg.epochs}: "
-                           f"{ {k: round(v, 6) for k, v in metrics.items() if isinstance(v, float)} }")
+                tqdm.write(f"swa of epochs {cfg.epochs - cfg.swa_epochs + 1}-{cfg.epochs}: {_shown(metrics)}")
         finally:
             if writer is not None:
                 writer.close()
