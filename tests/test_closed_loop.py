@@ -365,14 +365,14 @@ def test_drive_shadow_jobs_ride_a_checkpoint_beside_the_expert_and_time_its_turn
 
     from lidarnav.eval import commands
 
-    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "nav_hybrid_swa.pt"
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "nav_hybrid_fan.pt"
     tour = Scenario("intersections", "tour", str(town.osm), 0, LoopConfig(faults=None), distance_m=120.0)
     expert, = commands.drive_jobs([tour], [], [], expert=True)
     shadow, = commands.drive_jobs([tour], [str(ckpt)], ["none"], expert=False, lead_s=0.3, shadow=True)
     assert shadow.key(THIN).endswith("| lead 0.3 s | shadow")
     driver = commands._Driver(town.osm.parent, THIN)
     (alone, *_), (beside, *_) = driver.run(replace(expert, leg=0)), driver.run(replace(shadow, leg=0))
-    assert beside["shadow"] and beside["controller"] == "nav_hybrid_swa / none (lead 0.3 s) (beside the expert)"
+    assert beside["shadow"] and beside["controller"] == "nav_hybrid_fan / none (lead 0.3 s) (beside the expert)"
     assert beside["trace"]["x"] == alone["trace"]["x"] and beside["trace"]["curvature"] == alone["trace"]["curvature"]
     turns = [j for j in beside["junctions"] if j["maneuver"] != "straight"]
     assert turns and all(j["turn_in_m"] == a["turn_in_m"] for j, a in zip(beside["junctions"], alone["junctions"]))
