@@ -59,6 +59,13 @@ HISTORY_FILE = "history.json"
 CONFIG_FILE = "config.json"
 # settings that do not change what is computed: a resumed run may change them
 _MACHINERY = {"workers", "threads", "log_every"}
+
+
+def _run_settings(config: TrainConfig) -> dict:
+    """The settings a resumed run must share with the run it continues."""
+    return {k: v for k, v in config.to_dict().items() if k not in _MACHINERY}
+
+
 # Every batch's sparse tensors have other sizes, and glibc's malloc keeps the freed blocks of one
 # step in pieces the next cannot reuse: a CPU run's heap grew by about 30 MB a batch, to 8 GB.
 # And each backward pairs a kernel map with its transpose, which refer to each other (sparse.kmap:
@@ -343,9 +350,8 @@ class Trainer:
         record = read_checkpoint(path)
         # a field added since the run started reads as its default, the behaviour from before it
         stored = record.get("train_config")
-        stored = {k: v for k, v in TrainConfig.from_dict(stored).to_dict().items() if k not in _MACHINERY} if stored else None
-        wanted = {k: v for k, v in self.config.to_dict().items() if k not in _MACHINERY}
-        if stored != wanted or record.get("prepare_config") != self.prepare.to_json():
+        if not stored or _run_settings(TrainConfig.from_dict(stored)) != _run_settings(self.config) or \
+                record.get("prepare_config") != self.prepare.to_json():
             raise ValueError(f"{self.out} holds a run with other settings or data; use a new --out to start afresh")
         self.policy.load_state_dict(record["state_dict"])
         self.optimizer.load_state_dict(record["optimizer"])
