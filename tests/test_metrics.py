@@ -51,6 +51,72 @@ def test_maneuvers_junctions_and_spread():
     assert metrics.mean_spread([])[2] == 0
 
 
+@pytest.mark.parametrize("k, n", [(0, 1), (1, 1), (0, 5), (5, 5), (1, 3), (2, 7), (0, 40), (39, 40), (50, 100),
+                                  (126, 136)])
+def test_wilson_interval_matches_scipy(k, n):
+    stats = pytest.importorskip("scipy.stats")
+    for confidence in (0.95, 0.8):
+        ci = stats.binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+        lo, hi = metrics.wilson_interval(k, n, confidence)
+        assert (lo, hi) == pytest.approx((ci.low, ci.high), abs=1e-12)
+        assert 0.0 <= lo <= k / n <= hi <= 1.0 and hi > lo
+    assert metrics.wilson_interval(0, n)[0] == 0.0 and metrics.wilson_interval(n, n)[1] == 1.0  # exact ends
+
+
+def test_wilson_interval_edges():
+    assert all(math.isnan(x) for x in metrics.wilson_interval(0, 0))
+    for bad in ((-1, 5), (6, 5), (1, 0)):
+        with pytest.raises(ValueError, match="successes"):
+            metrics.wilson_interval(*bad)
+    with pytest.raises(ValueError, match="confidence"):
+        metrics.wilson_interval(1, 2, confidence=1.0)
+    narrow, wide = metrics.wilson_interval(8, 10, 0.8), metrics.wilson_interval(8, 10, 0.99)
+    assert wide[0] < narrow[0] and narrow[1] < wide[1]
+
+
+def _bootstrap_by_loop(counts, distances, confidence=0.95, resamples=2000, seed=0):
+    """The bootstrap of interventions per km written out as a plain loop over the documented draw."""
+    n = len(counts)
+    rates = []
+    for row in np.random.default_rng(seed).integers(0, n, (resamples, n)):
+        count = sum(counts[i] for i in row)
+        distance = sum(distances[i] for i in row)
+        if distance > 0:
+            rates.append(1000.0 * count / distance)
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    return tuple(np.percentile(rates, [tail, 100.0 - tail]))
+
+
+def test_bootstrap_rate_interval_is_the_documented_resampling_of_episodes():
+    counts = [0, 2, 1, 0, 5, 1, 0, 3]
+    distances = [500.0, 480.0, 510.0, 300.0, 520.0, 0.0, 450.0, 505.0]  # one episode without distance
+    for kwargs in ({}, {"seed": 7}, {"confidence": 0.8, "resamples": 300}):
+        assert metrics.bootstrap_rate_interval(counts, distances, **kwargs) == pytest.approx(
+            _bootstrap_by_loop(counts, distances, **kwargs), rel=1e-12)
+    assert metrics.bootstrap_rate_interval(counts, distances, seed=1) != metrics.bootstrap_rate_interval(counts, distances)
+    # all but one resample of [an episode without distance, one with] still have distance
+    assert metrics.bootstrap_rate_interval([1, 1], [0.0, 1000.0], resamples=50) == pytest.approx(
+        _bootstrap_by_loop([1, 1], [0.0, 1000.0], resamples=50))
+
+
+def test_bootstrap_rate_interval_brackets_the_pooled_rate_and_narrows_with_more_episodes():
+    counts = [0, 2, 1, 0, 5, 1, 0, 3]
+    distances = [500.0, 480.0, 510.0, 300.0, 520.0, 490.0, 450.0, 505.0]
+    pooled = metrics.interventions_per_km(sum(counts), sum(distances))
+    lo, hi = metrics.bootstrap_rate_interval(counts, distances)
+    assert lo < pooled < hi
+    lo4, hi4 = metrics.bootstrap_rate_interval(counts * 4, distances * 4)
+    assert lo4 < pooled < hi4 and hi4 - lo4 < 0.7 * (hi - lo)  # about half the width with 4x the episodes
+    # every episode at 2 per km: every resample pools to 2 per km
+    assert metrics.bootstrap_rate_interval([1, 2, 3, 0], [500.0, 1000.0, 1500.0, 0.0]) == (2.0, 2.0)
+    for empty in (([], []), ([0, 1], [0.0, 0.0])):
+        assert all(math.isnan(x) for x in metrics.bootstrap_rate_interval(*empty))
+    with pytest.raises(ValueError):
+        metrics.bootstrap_rate_interval([1, 2], [100.0])
+    with pytest.raises(ValueError):
+        metrics.bootstrap_rate_interval([-1], [100.0])
+
+
 def test_failure_tags_name_the_length_when_it_is_not_the_default():
     from lidarnav.eval.scenarios import failure_tag, lane_scenarios
     from lidarnav.sim.faults import FaultConfig
@@ -130,13 +196,14 @@ def test_turn_in_table_compares_the_policy_beside_the_expert_per_corner():
 
 
 def test_suite_tables_print_every_suite_driven_and_the_turn_ins_of_shadow_runs():
-    from lidarnav.eval.report import suite_tables
+    from lidarnav.eval.report import NOTATION, suite_tables
 
     corner = {"node": 4, "maneuver": "left", "success": False, "turn_in_m": 10.0, "policy_turn_in_m": 12.0,
               "turned_deg": 120.0, "policy_turned_deg": 126.0}
     tour = {"suite": "intersections", "controller": "p", "shadow": False, "junctions": [corner]}
     only = suite_tables([tour])
-    assert "Success per maneuver" in only and "| p | 0.00 (1) | 0.00 (1) |" in only
+    assert "Success per maneuver" in only and "| p | 0.00 [0.00, 0.79] (0/1) | 0.00 [0.00, 0.79] (0/1) |" in only
+    assert only.endswith(NOTATION) and "all towns" not in only
     assert "Success per node" in only and "tighter (deg)" not in only
     assert "| p | 4 left 1 / 1 |" in only
     passed = dict(corner, success=True)
@@ -145,6 +212,61 @@ def test_suite_tables_print_every_suite_driven_and_the_turn_ins_of_shadow_runs()
                          dict(tour, controller="q", junctions=[passed])])
     assert "| p | 2 straight 1 / 1, 4 left 1 / 2 |" in lost and "| q | none |" in lost
     assert "tighter (deg)" in suite_tables([tour, dict(tour, controller="p (beside the expert)", shadow=True)])
+
+
+def _lane_record(controller, interventions, distance_m, offset=0.3):
+    return {"suite": "lane", "controller": controller, "failures": "none", "interventions": [[0.0]] * interventions,
+            "metrics": {"distance_m": distance_m, "interventions_per_km": 1000.0 * interventions / distance_m,
+                        "mean_offset_m": offset, "max_offset_m": 2 * offset, "smoothness": 1e-3,
+                        "realtime_factor": 2.0, "latency_ms_median": 10.0}}
+
+
+def test_report_tables_give_rates_with_wilson_intervals_and_counts_and_pooled_per_km_with_bootstrap():
+    from lidarnav.eval.report import NOTATION, suite_tables
+
+    lane = [_lane_record("p", 1, 500.0), _lane_record("p", 0, 500.0), _lane_record("p", 3, 1000.0),
+            _lane_record("q", 0, 2000.0)]
+    # 126 of 136 recovery trials: 66 / 68 at 10 deg, 60 / 68 at 20 deg
+    recovery = [{"suite": "recovery", "controller": "p", "direction": "ccw", "seed": i % 4, "angle_deg": angle,
+                 "recovery": {"success": i < ok, "time_s": 3.0 if i < ok else math.nan}}
+                for angle, ok in ((10.0, 66), (20.0, 60)) for i in range(68)]
+    text = suite_tables(lane + recovery)
+    lo, hi = metrics.bootstrap_rate_interval([1, 0, 3], [500.0, 500.0, 1000.0])
+    assert lo < 2.0 < hi
+    assert f"| p | none | 3 | 2.00 | 2.0 [{lo:.1f}, {hi:.1f}] | 0.30 ± 0.00 |" in text  # 4 in 2 km, pooled
+    assert "| q | none | 1 | 2.00 | 0.0 [0.0, 0.0] |" in text
+    assert "| controller | direction | trials | success rate | time to stable (s) | 10 deg | 20 deg |" in text
+    assert ("| p | ccw | 136 | 0.93 [0.87, 0.96] (126/136) | 3.0 ± 0.0 | 0.97 [0.90, 0.99] (66/68) "
+            "| 0.88 [0.78, 0.94] (60/68) |") in text
+    assert "per-seed" not in text and text.count(NOTATION) == 2
+
+
+def test_intersections_of_several_towns_are_shown_over_all_towns_then_per_town():
+    from lidarnav.eval.report import intersection_tables
+
+    def tour(controller, town, passes):
+        return {"suite": "intersections", "controller": controller, "town": town, "shadow": False,
+                "junctions": [{"node": node, "maneuver": maneuver, "success": ok} for node, maneuver, ok in passes]}
+
+    results = [tour("p", "test-3", [(4, "left", True), (4, "left", False), (7, "right", True)]),
+               tour("p", "monaco", [(4, "straight", True), (9, "left", True)]),
+               tour("q", "monaco", [(4, "straight", False)])]
+    text = intersection_tables(results)
+    sections = text.split("\n\n")
+    assert sections[0].startswith("Success per maneuver, all towns")
+    assert ("| p | 0.80 [0.38, 0.96] (4/5) | 0.67 [0.21, 0.94] (2/3) | 1.00 [0.21, 1.00] (1/1) "
+            "| 1.00 [0.21, 1.00] (1/1) |") in text  # all, left, right, straight
+    assert "| controller | monaco | test-3 |" in text
+    assert "| p | 1.00 [0.34, 1.00] (2/2) | 0.67 [0.21, 0.94] (2/3) |" in text
+    assert "| q | 0.00 [0.00, 0.79] (0/1) | - |" in text
+    # node 4 is another intersection in each town
+    monaco = text[text.index("Success per node, town monaco"):text.index("Success per node, town test-3")]
+    assert "| p | 1.00 [0.34, 1.00] (2/2) | 1.00 [0.21, 1.00] (1/1) | 1.00 [0.21, 1.00] (1/1) |" in monaco
+    assert "| q | 0.00 [0.00, 0.79] (0/1) | 0.00 [0.00, 0.79] (0/1) | - |" in monaco and "| q | 4 straight 1 / 1 |" in monaco
+    test3 = text[text.index("Success per node, town test-3"):]
+    assert "| controller | all | 4 | 7 |" in test3 and "| p | 4 left 1 / 2 |" in test3 and "| q |" not in test3
+    one = intersection_tables(results[:1])
+    assert "all towns" not in one and "Success per town" not in one and "| p | 4 left 1 / 2 |" in one
 
 
 def test_checkpoints_of_the_same_file_name_get_names_that_tell_them_apart():

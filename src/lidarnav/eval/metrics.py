@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from statistics import NormalDist
 
 import numpy as np
 
@@ -39,6 +40,58 @@ def interventions_per_km(count: int, distance_m: float) -> float:
     if count < 0 or distance_m < 0:
         raise ValueError(f"need count >= 0 and distance >= 0, got {count}, {distance_m}")
     return 1000.0 * count / distance_m if distance_m > 0 else math.nan
+
+
+def _check_confidence(confidence: float) -> None:
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+
+
+def wilson_interval(successes: int, trials: int, confidence: float = 0.95) -> tuple[float, float]:
+    """(low, high): the Wilson score interval of the proportion successes / trials at `confidence`
+    (two-sided, normal quantile z): (p + z²/2n -+ z sqrt(p (1 - p) / n + z²/4n²)) / (1 + z²/n).
+    Within [0, 1], and of nonzero width at 0 / n and n / n too. NaNs for no trials."""
+    if not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials, got {successes} of {trials}")
+    _check_confidence(confidence)
+    if trials == 0:
+        return math.nan, math.nan
+    z = NormalDist().inv_cdf(0.5 + confidence / 2.0)  # two-sided: 1.96 for 0.95
+    n, p = trials, successes / trials
+    centre = p + z * z / (2 * n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    # the ends are exact at 0 / n and n / n (no rounding just off 0 or 1)
+    lo = 0.0 if successes == 0 else max(0.0, (centre - half) / (1 + z * z / n))
+    hi = 1.0 if successes == n else min(1.0, (centre + half) / (1 + z * z / n))
+    return lo, hi
+
+
+def bootstrap_rate_interval(counts: Sequence[int], distances_m: Sequence[float], confidence: float = 0.95,
+                            resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """(low, high) interventions per km: the percentile bootstrap interval at `confidence` of the
+    pooled rate 1000 sum(counts) / sum(distances_m) over episodes (one count and distance in m each).
+
+    Draw: `np.random.default_rng(seed).integers(0, n, (resamples, n))`, one row of episode indices
+    (with replacement) per resample; the bounds are np.percentile (linear) of the resamples' rates
+    at 50 -+ 50 confidence. Resamples without distance are left out. NaNs without episodes or distance.
+    """
+    c, d = np.asarray(counts, dtype=float), np.asarray(distances_m, dtype=float)
+    if c.shape != d.shape or c.ndim != 1:
+        raise ValueError(f"need one count and one distance per episode, got shapes {c.shape}, {d.shape}")
+    if (c < 0).any() or (d < 0).any():
+        raise ValueError("need counts >= 0 and distances >= 0")
+    if resamples < 1:
+        raise ValueError(f"need at least one resample, got {resamples}")
+    _check_confidence(confidence)
+    if c.size == 0 or d.sum() <= 0:
+        return math.nan, math.nan
+    idx = np.random.default_rng(seed).integers(0, c.size, (resamples, c.size))
+    dist = d[idx].sum(axis=1)
+    rates = 1000.0 * c[idx].sum(axis=1)[dist > 0] / dist[dist > 0]
+    if rates.size == 0:
+        return math.nan, math.nan
+    lo, hi = np.percentile(rates, [50.0 * (1 - confidence), 50.0 * (1 + confidence)])
+    return float(lo), float(hi)
 
 
 def offset_stats(offset: np.ndarray) -> tuple[float, float]:

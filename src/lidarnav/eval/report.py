@@ -2,12 +2,15 @@
 
 Results are the JSON the drive command writes: `results` (one record per episode, see
 `lidarnav.eval.commands.episode_record`) and `towns` (road polylines per town, for the maps).
-Every figure in the tables is a metrics.py definition, aggregated as mean +- standard deviation
-over the seeds (metrics.mean_spread).
+Every figure in the tables is a metrics.py definition. Success rates are successes / trials with
+a 95 % Wilson interval (metrics.wilson_interval), interventions per km the rate pooled over the
+episodes with a 95 % bootstrap interval over episodes (metrics.bootstrap_rate_interval), and the
+other figures mean +- standard deviation over the episodes (metrics.mean_spread).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections import defaultdict
 from pathlib import Path
@@ -18,9 +21,35 @@ from lidarnav.eval import metrics
 from lidarnav.files import save_figure, write_atomic
 
 
+NOTATION = ("rates: successes / trials with a 95 % Wilson interval; interventions per km: "
+            "pooled over episodes with a 95 % bootstrap interval over episodes")
+
+
 def _fmt(values, digits: int = 2) -> str:
     mean, std, n = metrics.mean_spread(values)
     return "n/a" if n == 0 else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+def _rate(successes: list[bool]) -> str:
+    """A success rate with its 95 % Wilson interval and counts, e.g. `0.93 [0.87, 0.96] (126/136)`;
+    `-` for no trials."""
+    if not successes:
+        return "-"
+    k, n = sum(map(bool, successes)), len(successes)
+    lo, hi = metrics.wilson_interval(k, n)
+    return f"{k / n:.2f} [{lo:.2f}, {hi:.2f}] ({k}/{n})"
+
+
+def _per_km(records: list[dict]) -> str:
+    """Interventions per km pooled over the episodes `records`, with its 95 % bootstrap interval
+    over them, e.g. `3.3 [1.2, 5.8]`; `n/a` without distance."""
+    counts = [len(r["interventions"]) for r in records]
+    distances = [r["metrics"]["distance_m"] for r in records]
+    rate = metrics.interventions_per_km(sum(counts), sum(distances))
+    if math.isnan(rate):  # no distance
+        return "n/a"
+    lo, hi = metrics.bootstrap_rate_interval(counts, distances)
+    return f"{rate:.1f} [{lo:.1f}, {hi:.1f}]"
 
 
 def _table(header: list[str], rows: list[list[str]]) -> str:
@@ -37,13 +66,14 @@ def _groups(results: list[dict], suite: str, keys: tuple[str, ...]) -> dict[tupl
 
 
 def lane_table(results: list[dict]) -> str:
-    """Interventions per km, offsets, smoothness and speed per controller and failure setting."""
+    """Interventions per km (pooled, bootstrap interval), offsets, smoothness and speed (mean +- std
+    over the runs) per controller and failure setting."""
     rows = []
     for (ctrl, failures), group in sorted(_groups(results, "lane", ("controller", "failures")).items()):
         m = [g["metrics"] for g in group]
         km = sum(x["distance_m"] for x in m) / 1000.0
         rows.append([ctrl, failures, str(len(group)), f"{km:.2f}",
-                     _fmt([x["interventions_per_km"] for x in m], 1),
+                     _per_km(group),
                      _fmt([x["mean_offset_m"] for x in m]), _fmt([x["max_offset_m"] for x in m]),
                      _fmt([1000 * x["smoothness"] for x in m]), _fmt([x["realtime_factor"] for x in m]),
                      _fmt([x["latency_ms_median"] for x in m], 0)])
@@ -53,50 +83,68 @@ def lane_table(results: list[dict]) -> str:
 
 
 def recovery_table(results: list[dict]) -> str:
-    """Recovery success per controller and direction, overall and per start angle; spread over seeds."""
+    """Recovery success per controller and direction, overall and per start angle (Wilson intervals
+    over the trials), and the time to stable (mean +- std over the trials that became stable)."""
     groups = _groups(results, "recovery", ("controller", "direction"))
     angles = sorted({g["angle_deg"] for group in groups.values() for g in group})
     rows = []
     for (ctrl, direction), group in sorted(groups.items()):
-        by_seed: dict[int, list[bool]] = defaultdict(list)
-        for g in group:
-            by_seed[g["seed"]].append(g["recovery"]["success"])
-        rows.append([ctrl, direction, str(len(group)),
-                     f"{np.mean([g['recovery']['success'] for g in group]):.2f}",
-                     _fmt([float(np.mean(v)) for v in by_seed.values()]),
+        rows.append([ctrl, direction, str(len(group)), _rate([g["recovery"]["success"] for g in group]),
                      _fmt([g["recovery"]["time_s"] for g in group], 1)]
                     + [_rate([g["recovery"]["success"] for g in group if g["angle_deg"] == a]) for a in angles])
-    return _table(["controller", "direction", "trials", "success rate", "per-seed rate",
-                   "time to stable (s)"] + [f"{a:g} deg" for a in angles], rows)
+    return _table(["controller", "direction", "trials", "success rate", "time to stable (s)"]
+                  + [f"{a:g} deg" for a in angles], rows)
 
 
-def _rate(successes: list[bool]) -> str:
-    return f"{np.mean(successes):.2f} ({len(successes)})" if successes else "-"
+def _passages(group: list[dict]) -> list[dict]:
+    return [j for r in group for j in r["junctions"]]
 
 
-def intersection_tables(results: list[dict]) -> str:
-    """Intersection success per maneuver and per intersection (node of the test track), and the
-    corners (node and maneuver) whose passages were lost."""
-    groups = _groups(results, "intersections", ("controller",))
-    out = []
-    for key in ("maneuver", "node"):
-        names = sorted({j[key] for g in groups.values() for r in g for j in r["junctions"]})
-        rows = []
-        for (ctrl,), group in sorted(groups.items()):
-            passes = [j for r in group for j in r["junctions"]]
-            rows.append([ctrl, _rate([j["success"] for j in passes])]
-                        + [_rate([j["success"] for j in passes if j[key] == n]) for n in names])
-        out.append(f"Success per {key} (rate and passages):\n\n"
-                   + _table(["controller", "all"] + [str(n) for n in names], rows))
+def _success_table(groups: dict[tuple, list[dict]], key: str, heading: str) -> str:
+    """Passage success per controller, over all passages and per value of junction field `key`."""
+    names = sorted({j[key] for g in groups.values() for j in _passages(g)})
+    rows = []
+    for (ctrl,), group in sorted(groups.items()):
+        passes = _passages(group)
+        rows.append([ctrl, _rate([j["success"] for j in passes])]
+                    + [_rate([j["success"] for j in passes if j[key] == n]) for n in names])
+    return f"{heading} (rate [95 % interval] (successes/passages)):\n\n" + _table(
+        ["controller", "all"] + [str(n) for n in names], rows)
+
+
+def _lost_table(groups: dict[tuple, list[dict]], heading: str) -> str:
+    """The corners (node, maneuver) each controller lost passages at."""
     rows = []
     for (ctrl,), group in sorted(groups.items()):
         corners: dict[tuple, list[bool]] = defaultdict(list)
-        for j in (j for r in group for j in r["junctions"]):
+        for j in _passages(group):
             corners[j["node"], j["maneuver"]].append(j["success"])
         lost = [f"{node} {maneuver} {passes.count(False)} / {len(passes)}"
                 for (node, maneuver), passes in sorted(corners.items()) if not all(passes)]
         rows.append([ctrl, ", ".join(lost) or "none"])
-    out.append("Lost passages per corner (node, maneuver: lost / passages):\n\n" + _table(["controller", "lost"], rows))
+    return f"{heading} (node, maneuver: lost / passages):\n\n" + _table(["controller", "lost"], rows)
+
+
+def intersection_tables(results: list[dict]) -> str:
+    """Intersection success per maneuver and per intersection (node of the town), and the corners
+    (node and maneuver) whose passages were lost. Results from more than one town: per maneuver
+    over all towns, per town, then per node and lost corners in each town (node ids are a town's own)."""
+    records = [r for r in results if r["suite"] == "intersections"]
+    towns = sorted({r.get("town") for r in records}, key=str)
+    groups = _groups(records, "intersections", ("controller",))
+    if len(towns) <= 1:
+        return "\n\n".join([_success_table(groups, "maneuver", "Success per maneuver"),
+                             _success_table(groups, "node", "Success per node"),
+                             _lost_table(groups, "Lost passages per corner")])
+    out = [_success_table(groups, "maneuver", "Success per maneuver, all towns")]
+    rows = [[ctrl] + [_rate([j["success"] for r in group if r.get("town") == t for j in r["junctions"]])
+                      for t in towns] for (ctrl,), group in sorted(groups.items())]
+    out.append("Success per town (rate [95 % interval] (successes/passages)):\n\n"
+               + _table(["controller"] + [str(t) for t in towns], rows))
+    for t in towns:
+        in_town = _groups([r for r in records if r.get("town") == t], "intersections", ("controller",))
+        out += [_success_table(in_town, "node", f"Success per node, town {t}"),
+                _lost_table(in_town, f"Lost passages per corner, town {t}")]
     return "\n\n".join(out)
 
 
@@ -222,7 +270,7 @@ def suite_tables(results: list[dict]) -> str:
     """The tables of every suite in the results (and the turn-in table of shadow runs), as the
     drive command prints them."""
     suites = {r["suite"] for r in results}
-    tables = [table(results) for suite, _, table in SUITE_TABLES if suite in suites]
+    tables = [f"{table(results)}\n\n{NOTATION}" for suite, _, table in SUITE_TABLES if suite in suites]
     if any(r.get("shadow") for r in results):
         tables.append(turn_in_table(results))
     return "\n\n".join(tables)
@@ -240,7 +288,7 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
     for suite, heading, table in SUITE_TABLES:
         if suite not in suites:
             continue
-        parts += [f"## {heading}", "", table(results), ""]
+        parts += [f"## {heading}", "", table(results), "", NOTATION, ""]
         if suite == "recovery":
             for i, (ctrl, group) in enumerate(sorted(_groups(results, "recovery", ("controller",)).items())):
                 name = f"recovery-{i:02d}.png"
