@@ -37,6 +37,8 @@ from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor, WheelOdomet
 from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState
 from lidarnav.sim.world import World, build_world
 
+NO_RETURNS = np.zeros((0, 4), dtype=np.float32)  # the scan handed to a controller that reads none
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -51,7 +53,8 @@ class Frame:
 
 
 class Controller(Protocol):
-    """Something that steers: told the episode's route, reset by the safety driver, asked each frame."""
+    """Something that steers: told the episode's route, reset by the safety driver, asked each frame.
+    A controller whose `reads_lidar` is False (default True) is handed an empty scan: none is cast."""
 
     label: str
 
@@ -113,8 +116,11 @@ class ExpertReference:
     that wanders slowly over distance (Ornstein-Uhlenbeck, standard deviation timing_sigma,
     correlation length timing_length m): an expert that places its turns that much early or late,
     which shows how precisely a controller must know where a junction is (a map placed by the
-    GPS alone knows it to about the GPS error).
+    GPS alone knows it to about the GPS error). It steers by the true pose alone, so no LiDAR scan
+    is cast for it.
     """
+
+    reads_lidar = False
 
     def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0), timing_sigma: float = 0.0,
                  timing_length: float = 30.0) -> None:
@@ -281,7 +287,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
             offset, heading_error = 0.0, 0.0
         speed = speed_driver.act(state).speed
         pose = town.world.sensor_pose(state.x, state.y, state.yaw, params.wheelbase)
-        scan = town.lidar.scan(pose, rng_lidar)
+        scan = town.lidar.scan(pose, rng_lidar) if getattr(controller, "reads_lidar", True) else NO_RETURNS
         fault = None
         if faults is not None:
             scan, fault = faults.apply(scan, state.distance)
