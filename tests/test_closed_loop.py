@@ -323,6 +323,8 @@ def test_loop_config_sets_the_gps_error(town, path):
 class LocalisingExpert(ExpertReference):
     """The expert drives; a map localiser runs on the car's sensors beside it, scored against the truth."""
 
+    reads_lidar = True  # the localiser does
+
     def begin(self, route, path):
         super().begin(route, path)
         self.route, self.localiser, self.errors = route, localiser_for(route.network), []

@@ -141,7 +141,7 @@ def test_drive_seeds_take_a_count_or_a_range_that_goes_on_from_an_earlier_run():
     later = suite_scenarios("intersections", seeds("16-18"), None)
     assert [s.seed for s in later] == [16, 17, 18] and later[0].name == "intersections-seed16"
     assert {s.seed for s in suite_scenarios("recovery", seeds("4-5"), None)} == {4, 5}
-    assert [s.town for s in suite_scenarios("lane", seeds("4-5"), None)] == ["test-1", "test-2"]  # as seeds 4, 5 of 6
+    assert [s.town for s in suite_scenarios("lane", seeds("4-5"), None)] == ["dev-1", "dev-2"]  # as seeds 4, 5 of 6
     for bad in ("0", "5-3", "-2", "a-b", "2-"):
         with pytest.raises(SystemExit):
             seeds(bad)

@@ -354,3 +354,64 @@ def write_osm(path: str | os.PathLike, nodes: Iterable[OsmNode], ways: Iterable[
         f.write("</osm>\n")
     os.replace(tmp, path)
     return path
+
+
+def crop_osm(source: str | os.PathLike, target: str | os.PathLike, centre: tuple[float, float],
+             half_m: float) -> Path:
+    """Write the part of an OSM file within a square of 2 `half_m` m about `centre` (lat, lon) to
+    `target` (OSM XML), with that square as its bounds (so `read_osm` projects about `centre`).
+
+    Kept: drivable roads, fences and tree nodes inside the square, a road cut where it leaves the
+    square (each stretch inside becomes a way of its own, under a new id above the file's largest),
+    and the buildings wholly inside it. Tags are kept as they are.
+    """
+    import osmium
+
+    source = Path(source)
+    if not source.is_file():
+        raise FileNotFoundError(source)
+    proj = LocalProjection(*centre)
+    nodes: dict[int, OsmNode] = {}
+    ways: list[OsmWay] = []
+    cut: list[tuple[dict, list[int]]] = []
+    top = 0
+    try:
+        for o in osmium.FileProcessor(str(source)).with_locations():
+            top = max(top, o.id)
+            if o.is_node():
+                if o.tags.get("natural") == "tree" and o.location.valid():
+                    x, y = proj.to_xy(o.location.lat, o.location.lon)
+                    if max(abs(float(x)), abs(float(y))) <= half_m:
+                        nodes[o.id] = OsmNode(o.id, o.location.lat, o.location.lon, {"natural": "tree"})
+                continue
+            if not o.is_way():
+                continue
+            tags = {t.k: t.v for t in o.tags}
+            road = tags.get("highway") in DRIVABLE and tags.get("area") != "yes"
+            building = "building" in tags and tags["building"] != "no"
+            if not (road or building or tags.get("barrier") in ("fence", "wall", "hedge")):
+                continue
+            refs = [(n.ref, n.location.lat, n.location.lon) for n in o.nodes if n.location.valid()]
+            if not refs:
+                continue
+            x, y = proj.to_xy(np.array([r[1] for r in refs]), np.array([r[2] for r in refs]))
+            inside = np.maximum(np.abs(x), np.abs(y)) <= half_m
+            if building:
+                if not inside.all() or len(refs) < 4 or refs[0][0] != refs[-1][0]:
+                    continue
+                runs = [refs]
+            else:
+                edges = np.flatnonzero(np.diff(np.r_[0, inside.astype(int), 0]))
+                runs = [refs[a:b] for a, b in zip(edges[::2], edges[1::2]) if b - a >= 2]
+            for i, run in enumerate(runs):
+                for ref, lat, lon in run:
+                    nodes.setdefault(ref, OsmNode(ref, lat, lon))
+                if i == 0:
+                    ways.append(OsmWay(o.id, [r[0] for r in run], tags))
+                else:
+                    cut.append((tags, [r[0] for r in run]))
+    except RuntimeError as e:
+        raise ValueError(f"cannot read OSM file {source}: {e}") from e
+    ways += [OsmWay(top + 1 + i, refs, tags) for i, (tags, refs) in enumerate(cut)]
+    lat, lon = proj.to_latlon(np.array([-half_m, half_m]), np.array([-half_m, half_m]))
+    return write_osm(target, nodes.values(), ways, (float(lat[0]), float(lon[0]), float(lat[1]), float(lon[1])))

@@ -35,6 +35,7 @@ from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
+from lidarnav.sim.splits import OSM_DIR_ENV, REAL_TOWNS, SPLITS, split_towns
 from lidarnav.sim.sensors import GPS_SIGMA_M
 
 FUSIONS = ("none", "uniform", "evidential")
@@ -44,9 +45,10 @@ JOURNAL_SUFFIX = ".partial.jsonl"
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lidar_hybrid.pt"
 
 
-def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False) -> dict:
+def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False, census: dict | None = None) -> dict:
     """One episode as JSON-ready data: what ran, its metrics, its outcome per suite, its trace.
-    `shadow`: the policy rode beside the expert (closed_loop.Shadow)."""
+    `census`: a recovery scenario's candidate starts (Scenario.start_census); `shadow`: the policy
+    rode beside the expert (closed_loop.Shadow)."""
     rec = {
         "suite": sc.suite, "scenario": sc.name, "town": sc.town, "seed": sc.seed,
         "controller": ep.controller, "fusion": fusion, "shadow": shadow,
@@ -65,6 +67,7 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False)
             "success": metrics.recovery_success(ep.t, ep.offset, ep.heading_error, bool(ep.interventions)),
             "time_s": metrics.recovery_time(ep.t, ep.offset, ep.heading_error),
         }
+        rec["start_census"] = census
     if sc.suite == "intersections":
         ok = metrics.junction_success([j[0] for j in ep.junctions], [iv[1] for iv in ep.interventions])
         since = [-math.inf] + [j[0] for j in ep.junctions[:-1]]
@@ -196,9 +199,11 @@ class _Driver:
         if sc.town not in self.towns:
             self.towns[sc.town] = Town.load(sc.write_town(self.folder), self.lidar, seed=0)
         town = self.towns[sc.town]
-        legs = sc.plan(town.network.graph())
+        graph = town.network.graph()
+        legs = sc.plan(graph)
+        census = sc.start_census(graph) if sc.suite == "recovery" else None
         return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
-                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow)
+                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow, census)
                 for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]
 
 
@@ -316,23 +321,61 @@ def _seeds(text: str) -> int | range:
     return seeds
 
 
+def drive_towns(towns: Sequence[str], split: str | None) -> list[str] | None:
+    """The towns `lidarnav drive` drives: those named, then the split's (None: the suites' defaults)."""
+    named = list(towns) + (list(split_towns(split)) if split else [])
+    return list(dict.fromkeys(named)) or None
+
+
 def _drive(args: argparse.Namespace) -> int:
+    try:
+        return _drive_towns(args)
+    except (ValueError, FileNotFoundError) as e:  # a town that cannot hold a suite, a missing file
+        raise SystemExit(f"lidarnav drive: error: {e}") from None
+
+
+def held_scenarios(scenarios: Sequence[Scenario], strict: bool) -> tuple[list[Scenario], list[str]]:
+    """The scenarios whose town can hold their suite (Scenario.plan), and why each other cannot.
+    `strict`: raise the first refusal's ValueError instead (a town the user named)."""
+    kept, refused, graphs = [], [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for sc in scenarios:
+            if sc.town not in graphs:
+                graphs[sc.town] = read_osm(sc.write_town(Path(tmp))).graph()
+            try:
+                sc.plan(graphs[sc.town])
+            except ValueError as e:
+                if strict:
+                    raise
+                refused.append(f"{sc.name}: {e}")
+                continue
+            kept.append(sc)
+    return kept, refused
+
+
+def _drive_towns(args: argparse.Namespace) -> int:
+    towns = drive_towns(args.town, args.split)
     scenarios = [s for f in args.failures
                  for s in suite_scenarios(args.suite, args.seeds,
                                           FaultConfig(tuple(args.failure_kinds), frames=args.failure_frames)
                                           if f == "every50m" else None,
-                                          args.lane_m)]
+                                          args.lane_m, towns)]
     seen, unique = set(), []
     for s in scenarios:  # recovery ignores the failure setting: run it once
         if s.name not in seen:
             seen.add(s.name)
             unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
+    # a town named is refused for a suite it cannot hold; a split's town is left out of it, said so
+    unique, left_out = held_scenarios(unique, strict=not args.split)
+    for line in left_out:
+        print(f"left out: {line}")
     jobs = drive_jobs(unique, args.checkpoint, args.fusion, args.expert or args.expert_timing_error > 0,
                       args.without_route, args.skip_repeated_scans, args.lead_s, args.expert_timing_error,
                       {"trained": None, "gps": False, "lidar": True}[args.map_position], args.fusion_window,
                       args.shadow)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
     data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
+    data["left_out"] = left_out
     if args.json:
         write_json(Path(args.json), json_safe(data), indent=None)
         journal.unlink(missing_ok=True)
@@ -402,6 +445,14 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
                    help="draw the route map at the GPS fix or the LiDAR-localised position (default: as the "
                         "checkpoint's cache drew it)")
     p.add_argument("--suite", choices=SUITES + ("all",), default="lane")
+    p.add_argument("--town", action="append", default=[], metavar="TOWN",
+                   help="drive this town (repeat for several): an OSM file (.osm, .osm.gz, .osm.bz2, .osm.pbf), "
+                        f"a procedural town (train-<i>, dev-<i>, test-<i>, track) or a real extract "
+                        f"({', '.join(REAL_TOWNS)}, looked for in ${OSM_DIR_ENV} or ../shared/data/osm); "
+                        "default: dev-0..2 (track for intersections), seed i on town i %% 3")
+    p.add_argument("--split", choices=tuple(SPLITS), default=None,
+                   help="drive every town of the split: dev (where models and settings are chosen) or test "
+                        "(held out, only reported): " + "; ".join(f"{k}: {' '.join(v)}" for k, v in SPLITS.items()))
     p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
     p.add_argument("--failure-frames", type=int, default=FaultConfig.frames, metavar="N",

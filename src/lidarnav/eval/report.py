@@ -92,8 +92,29 @@ def recovery_table(results: list[dict]) -> str:
         rows.append([ctrl, direction, str(len(group)), _rate([g["recovery"]["success"] for g in group]),
                      _fmt([g["recovery"]["time_s"] for g in group], 1)]
                     + [_rate([g["recovery"]["success"] for g in group if g["angle_deg"] == a]) for a in angles])
-    return _table(["controller", "direction", "trials", "success rate", "time to stable (s)"]
-                  + [f"{a:g} deg" for a in angles], rows)
+    table = _table(["controller", "direction", "trials", "success rate", "time to stable (s)"]
+                   + [f"{a:g} deg" for a in angles], rows)
+    census = start_census_table(results)
+    return f"{table}\n\n{census}" if census else table
+
+
+def start_census_table(results: list[dict]) -> str:
+    """Per town, the candidate recovery starts its seeds offered, kept and rejected, and why
+    (scenarios.recovery_start); empty for records without a census."""
+    seen: dict[str, dict[int, dict]] = defaultdict(dict)
+    for r in results:
+        if r["suite"] == "recovery" and r.get("start_census"):
+            seen[r["town"]][r["seed"]] = r["start_census"]
+    if not seen:
+        return ""
+    reasons = sorted({k for by_seed in seen.values() for c in by_seed.values() for k in c["rejected"]})
+    rows = [[str(town), str(len(by_seed)), str(sum(c["offered"] for c in by_seed.values())),
+             str(sum(c["kept"] for c in by_seed.values()))]
+            + [str(sum(c["rejected"].get(k, 0) for c in by_seed.values())) for k in reasons]
+            for town, by_seed in sorted(seen.items())]
+    return ("Recovery starts per town (candidates offered over its seeds, kept, and rejected for: a junction "
+            "near, a curved stretch, a narrow road, a route too short):\n\n"
+            + _table(["town", "seeds", "offered", "kept"] + [f"rejected: {k}" for k in reasons], rows))
 
 
 def _passages(group: list[dict]) -> list[dict]:
@@ -284,6 +305,8 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
     parts = ["# Closed-loop evaluation", ""]
     if data.get("note"):
         parts += [data["note"], ""]
+    if data.get("left_out"):
+        parts += ["Left out (the town cannot hold the suite):", ""] + [f"- {line}" for line in data["left_out"]] + [""]
     suites = {r["suite"] for r in results}
     for suite, heading, table in SUITE_TABLES:
         if suite not in suites:

@@ -1,22 +1,29 @@
 """The evaluation suites: lane-stable driving, recovery from near-crash rotations, intersections.
 
-  lane           lane-stable routes on held-out test towns (seed i drives test town i % towns),
-                 straight through every junction (a LiDAR-only policy cannot know where a
-                 route turns; turns are the intersections suite's), `lane_m` metres each
-                 where the town has a road that long, with or without a LiDAR failure every 50 m;
-  recovery       start on the lane centre of a straight stretch clear of junctions, rotated clockwise (-) or
-                 counter-clockwise (+) by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The
-                 heading rule would fire at once (the start is beyond pi/10 by construction), so
-                 the safety driver steps in only when the car leaves the road (2.5 m off the
-                 lane centre) or turns across it (pi/2); a trial succeeds when the car is
-                 stable within 10 s (metrics.recovery_success);
-  intersections  one route on the test track through every junction, turning left, right or
-                 going straight, greedily towards the nearest junction not yet passed.
+Each suite drives the towns it is given (`sim.splits`: a split's towns, named towns or OSM files),
+every seed on every town; without towns, the dev towns it always drove (`DEFAULT_TOWNS`).
+
+  lane           lane-stable routes straight through every junction (a LiDAR-only policy cannot
+                 know where a route turns; turns are the intersections suite's), `lane_m` metres
+                 each, with or without a LiDAR failure every 50 m;
+  recovery       start on the lane centre of a straight stretch clear of junctions, wide enough
+                 to recover on (`recovery_start`), rotated clockwise (-) or counter-clockwise (+)
+                 by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The heading rule would fire at
+                 once (the start is beyond pi/10 by construction), so the safety driver steps in
+                 only when the car leaves the road (2.5 m off the lane centre) or turns across it
+                 (pi/2); a trial succeeds when the car is stable within 10 s (metrics.recovery_success);
+  intersections  a tour of the town's junctions (at most `TOUR_JUNCTIONS` of them, a fixed
+                 subset where the town has more), turning left, right or going straight, greedily
+                 towards the nearest junction not yet passed.
+
+A town that cannot hold a suite (no lane-stable route of `lane_m`, no junction, no start to
+recover from) is refused by `Scenario.plan` with a message naming the town and the suite.
 """
 
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,12 +33,21 @@ import numpy as np
 from lidarnav.data.osm import street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
-from lidarnav.sim.driver import DriverParams, LanePath, drivable_core, lane_path, random_route
+from lidarnav.sim.driver import DriverParams, LanePath, _edge, drivable_core, lane_path, random_route
 from lidarnav.sim.faults import FaultConfig
-from lidarnav.sim.town import test_town, test_track
+from lidarnav.sim import splits
 
 SUITES = ("lane", "recovery", "intersections")
+DEFAULT_TOWNS = {"lane": ("dev-0", "dev-1", "dev-2"), "recovery": ("dev-0", "dev-1", "dev-2"),
+                 "intersections": ("track",)}  # seed i drives town i % len, when no town is named
 LEG_NODES = 6
+TOUR_JUNCTIONS = 20  # a tour's targets: a fixed subset of a town's junctions where it has more
+TOUR_MAX_M = 3000.0  # and its length, at most (about)
+RECOVERY_AHEAD_M = 60.0  # the straight stretch a recovery start needs ahead of it
+RECOVERY_BEHIND_M = 15.0  # and clear of junctions behind it
+RECOVERY_MAX_CURVATURE = 0.02  # 1/m, the stretch's peak: a radius of 50 m
+RECOVERY_MIN_WIDTH = 5.0  # m, the road's: a car 2.5 m off its lane centre is still on a road this wide
+RECOVERY_CANDIDATES = 16  # random routes whose straightest start is a candidate
 RECOVERY_ANGLES_DEG = (10.0, 20.0, 30.0)
 RECOVERY_CONFIG = LoopConfig(faults=None, max_offset=2.5, max_heading=math.pi / 2,
                              stop_on_intervention=True, speed=DriverParams(cruise_speed=5.0))
@@ -43,7 +59,7 @@ class Scenario:
 
     suite: str
     name: str
-    town: str  # "test-<i>", "track" or an OSM file
+    town: str  # a town's name (sim.splits) or an OSM file
     seed: int  # route and sensor noise
     loop: LoopConfig = field(default_factory=LoopConfig)
     distance_m: float | None = None
@@ -53,37 +69,37 @@ class Scenario:
 
     def write_town(self, folder: Path) -> Path:
         """This scenario's town as OSM: the file itself, or generated into `folder` (once per name)."""
-        if self.town.endswith((".osm", ".osm.gz", ".osm.bz2", ".osm.pbf")):
-            return Path(self.town)
-        out = Path(folder) / f"{self.town}.osm"
-        if not out.exists():
-            if self.town == "track":
-                test_track(out)
-            else:
-                test_town(int(self.town.split("-")[1]), out)
-        return out
+        return splits.write_town(self.town, folder)
 
     def plan(self, graph) -> list[tuple[LanePath, float]]:
-        """The legs to drive: lane paths and the arc length to start each at.
+        """The legs to drive: lane paths and the arc length to start each at. ValueError, naming
+        the town and the suite, where the town cannot hold the suite.
 
         The junction tour is driven in legs of `LEG_NODES` roads, overlapping by one road so that
         every junction is inside some leg (lane_path places junctions by the summed road lengths,
         a guess that drifts on long routes).
         """
         rng = np.random.default_rng([self.seed, SUITES.index(self.suite)])
-        if self.suite == "intersections":
-            tour = junction_tour(graph, rng)
-            starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
-            return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
-        length = self.distance_m if self.distance_m is not None else 200.0
-        if self.suite == "lane":  # run_episode stops max_lookahead (12 m) short of the path's end
-            return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
-        path = lane_path(graph, random_route(graph, rng, length + 100.0))
-        if not self.straight_start:
-            return [(path, 0.0)]
-        ends = [(0.0, path.nodes[0]), (path.length, path.nodes[-1])]
-        junctions = [s for s, node in ends + [(j.s, j.node) for j in path.junctions] if street_count(graph, node) >= 3]
-        return [(path, straightest_start(path, 60.0, avoid=junctions))]
+        try:
+            if self.suite == "intersections":
+                tour = junction_tour(graph, rng, tour_targets(graph, self.town))
+                starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
+                return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
+            length = self.distance_m if self.distance_m is not None else 200.0
+            if self.suite == "lane":  # run_episode stops max_lookahead (12 m) short of the path's end
+                return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
+            if not self.straight_start:
+                return [(lane_path(graph, random_route(graph, rng, length + 100.0)), 0.0)]
+            path, start, _ = recovery_start(graph, rng, length + 100.0)
+            return [(path, start)]
+        except ValueError as e:
+            raise ValueError(f"town {self.town} cannot hold the {self.suite} suite: {e}") from None
+
+    def start_census(self, graph) -> dict:
+        """A recovery scenario's candidate starts: how many its town offered, why each rejected
+        one was (`recovery_start`)."""
+        rng = np.random.default_rng([self.seed, SUITES.index(self.suite)])
+        return recovery_start(graph, rng, (self.distance_m or 200.0) + 100.0)[2]
 
 
 def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: int = 64) -> LanePath:
@@ -99,10 +115,51 @@ def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: in
         if best is None or path.length > best.length:
             best = path
         if best.length >= length_m:
-            break
+            return best
     if best is None:
         raise ValueError("the road graph has no road to drive straight along")
-    return best
+    raise ValueError(f"no lane-stable route of {length_m:.0f} m (the longest of {tries} tries: {best.length:.0f} m)")
+
+
+def recovery_start(graph, rng: np.random.Generator, length_m: float) -> tuple[LanePath, float, dict]:
+    """A start to recover from: (path, arc length, census). Each of `RECOVERY_CANDIDATES` random
+    routes of `length_m` offers its straightest start (`straightest_start`); a candidate is
+    rejected when a junction lies within `RECOVERY_BEHIND_M` m before it or `RECOVERY_AHEAD_M` m
+    after it ("junction"), the stretch curves more than `RECOVERY_MAX_CURVATURE` ("curved"), its
+    road is narrower than `RECOVERY_MIN_WIDTH` ("narrow") or the route ends within the stretch
+    ("short"). The first candidate kept is the start; the census counts the candidates offered,
+    kept and rejected for each reason. ValueError when none is kept."""
+    census = {"offered": 0, "kept": 0, "rejected": {"junction": 0, "curved": 0, "narrow": 0, "short": 0}}
+    chosen = None
+    for _ in range(RECOVERY_CANDIDATES):
+        census["offered"] += 1
+        nodes = random_route(graph, rng, length_m)
+        if len(nodes) < 2:  # a one-way trap at its first node
+            census["rejected"]["short"] += 1
+            continue
+        path = lane_path(graph, nodes)
+        ends = [(0.0, path.nodes[0]), (path.length, path.nodes[-1])]
+        junctions = [s for s, node in ends + [(j.s, j.node) for j in path.junctions] if street_count(graph, node) >= 3]
+        start = straightest_start(path, RECOVERY_AHEAD_M, avoid=junctions, behind=RECOVERY_BEHIND_M)
+        stretch = (path.s >= start) & (path.s <= start + RECOVERY_AHEAD_M)
+        road = sum(j.s <= start for j in path.junctions)  # the route's road the start lies on
+        if start + RECOVERY_AHEAD_M > path.length - 12.0:
+            reason = "short"
+        elif any(start - RECOVERY_BEHIND_M <= s <= start + RECOVERY_AHEAD_M for s in junctions):
+            reason = "junction"
+        elif np.abs(path.curvature[stretch]).max() > RECOVERY_MAX_CURVATURE:
+            reason = "curved"
+        elif _edge(graph, path.nodes[road], path.nodes[road + 1])["width"] < RECOVERY_MIN_WIDTH:
+            reason = "narrow"
+        else:
+            census["kept"] += 1
+            chosen = chosen or (path, start)
+            continue
+        census["rejected"][reason] += 1
+    if chosen is None:
+        why = ", ".join(f"{k} {v}" for k, v in census["rejected"].items() if v)
+        raise ValueError(f"none of its {census['offered']} candidate recovery starts is clear ({why})")
+    return (*chosen, census)
 
 
 def straightest_start(path: LanePath, ahead: float, avoid: Sequence[float] = (), behind: float = 15.0) -> float:
@@ -124,28 +181,48 @@ def straightest_start(path: LanePath, ahead: float, avoid: Sequence[float] = (),
     return float(s[int(np.argmin(peak))])
 
 
-def junction_tour(graph, rng: np.random.Generator, max_steps: int = 400) -> list[int]:
-    """A walk over the graph that passes every junction (>= 3 streets) it can reach, never turning back.
+def tour_targets(graph, town: str) -> set[int]:
+    """The junctions (>= 3 streets in the drivable core) a tour of `town` visits: all of them, or
+    where there are more than `TOUR_JUNCTIONS`, a subset of that many fixed by the town's name.
+    ValueError for a town without a junction."""
+    core = drivable_core(graph)
+    junctions = sorted(n for n in core if core.degree(n) >= 3)
+    if not junctions:
+        raise ValueError("its road graph has no junction")
+    if len(junctions) <= TOUR_JUNCTIONS:
+        return set(junctions)
+    fixed = np.random.default_rng(zlib.crc32(Path(town).name.encode()))
+    return {junctions[i] for i in fixed.choice(len(junctions), TOUR_JUNCTIONS, replace=False)}
 
-    At each node it takes the next road towards the nearest junction not yet passed (ties drawn
-    from rng); the walk ends when all are passed, one road beyond the last.
+
+def junction_tour(graph, rng: np.random.Generator, targets: set[int] | None = None,
+                  max_m: float = TOUR_MAX_M) -> list[int]:
+    """A walk over the graph that passes every junction of `targets` (default: every junction, a
+    node of >= 3 streets) that it can reach, never turning back, in at most about `max_m` metres.
+
+    At each node it takes the next road towards the nearest target not yet passed, by the roads'
+    directions (ties drawn from rng); a target no next road can reach is given up. The walk ends
+    when all are passed, one road beyond the last junction, or past `max_m`.
     """
     import networkx as nx
 
     core = drivable_core(graph)
     junctions = {n for n in core if core.degree(n) >= 3}
-    dist = dict(nx.all_pairs_shortest_path_length(core))
-    node = min(junctions or core)
-    route, prev, todo = [node], None, junctions - {node}
+    targets = junctions if targets is None else set(targets)
+    dist = dict(nx.all_pairs_shortest_path_length(nx.DiGraph(graph.subgraph(core.nodes))))
+    node = min(targets or core)
+    route, prev, todo, metres = [node], None, targets - {node}, 0.0
     # junction passages are interior route nodes: keep going one road past the last junction
-    for _ in range(max_steps):
+    while metres < max_m:
         options = sorted(v for v in graph.successors(node) if v in core and v not in (prev, node))
+        todo = {j for j in todo if any(j in dist[v] for v in options)}
         if not options or (not todo and route[-1] not in junctions):
             break
         if todo:
             near = [min(dist[v].get(j, math.inf) for j in todo) for v in options]
             options = [v for v, d in zip(options, near) if d == min(near)]
         prev, node = node, options[int(rng.integers(len(options)))]
+        metres += _edge(graph, prev, node)["length"]
         route.append(node)
         todo.discard(node)
     return route
@@ -192,40 +269,56 @@ def seed_range(seeds: int | range) -> range:
     return range(seeds) if isinstance(seeds, int) else seeds
 
 
-def lane_scenarios(seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0, towns: int = 3) -> Iterator[Scenario]:
-    """Lane-stable runs, seed i on test town i % towns, with `faults` (None: no failures)."""
+def _towns_seeds(suite: str, seeds: int | range, towns: Sequence[str] | None) -> Iterator[tuple[str, int, str]]:
+    """(town, seed, the scenario name's town part) of a suite: every seed on every town named, or
+    without towns seed i on DEFAULT_TOWNS[suite][i % len] (its name then carries the seed only)."""
+    for town in towns or (None,):
+        for seed in seed_range(seeds):
+            if town is None:
+                default = DEFAULT_TOWNS[suite]
+                yield default[seed % len(default)], seed, ""
+            else:
+                yield splits.check_town(town), seed, f"-{Path(town).name}"
+
+
+def lane_scenarios(seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0,
+                   towns: Sequence[str] | None = None) -> Iterator[Scenario]:
+    """Lane-stable runs with `faults` (None: no failures), each seed on each town."""
     loop = LoopConfig(faults=faults)
     tag = failure_tag(faults)
-    for seed in seed_range(seeds):
-        yield Scenario("lane", f"lane-{tag}-seed{seed}", f"test-{seed % towns}", seed, loop, distance_m=lane_m)
+    for town, seed, part in _towns_seeds("lane", seeds, towns):
+        yield Scenario("lane", f"lane-{tag}{part}-seed{seed}", town, seed, loop, distance_m=lane_m)
 
 
-def recovery_scenarios(seeds: int | range, angles_deg=RECOVERY_ANGLES_DEG) -> Iterator[Scenario]:
-    """Recovery trials: each seed and angle, clockwise and counter-clockwise."""
-    for seed in seed_range(seeds):
+def recovery_scenarios(seeds: int | range, angles_deg=RECOVERY_ANGLES_DEG,
+                       towns: Sequence[str] | None = None) -> Iterator[Scenario]:
+    """Recovery trials: each seed on each town, each angle, clockwise and counter-clockwise."""
+    for town, seed, part in _towns_seeds("recovery", seeds, towns):
         for angle in angles_deg:
             for sign, direction in ((-1.0, "cw"), (1.0, "ccw")):
-                yield Scenario("recovery", f"recovery-{direction}-{angle:g}deg-seed{seed}",
-                               f"test-{seed % 3}", seed, RECOVERY_CONFIG, distance_m=200.0,
+                yield Scenario("recovery", f"recovery-{direction}-{angle:g}deg{part}-seed{seed}",
+                               town, seed, RECOVERY_CONFIG, distance_m=200.0,
                                duration_s=12.0, rotation=sign * math.radians(angle), straight_start=True)
 
 
-def intersection_scenarios(seeds: int | range, faults: FaultConfig | None = None) -> Iterator[Scenario]:
-    """The junction tour of the test track, once per seed (sensor noise differs)."""
+def intersection_scenarios(seeds: int | range, faults: FaultConfig | None = None,
+                           towns: Sequence[str] | None = None) -> Iterator[Scenario]:
+    """The junction tour of each town, once per seed (sensor noise and tie-breaks differ)."""
     loop = LoopConfig(faults=faults)
-    for seed in seed_range(seeds):
-        yield Scenario("intersections", f"intersections-seed{seed}", "track", seed, loop, distance_m=math.inf)
+    for town, seed, part in _towns_seeds("intersections", seeds, towns):
+        yield Scenario("intersections", f"intersections{part}-seed{seed}", town, seed, loop, distance_m=math.inf)
 
 
-def suite_scenarios(suite: str, seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0) -> list[Scenario]:
-    """The scenarios of one suite ("lane", "recovery", "intersections") or of "all"; recovery
-    trials have no failures whatever `faults` says."""
+def suite_scenarios(suite: str, seeds: int | range, faults: FaultConfig | None, lane_m: float = 500.0,
+                    towns: Sequence[str] | None = None) -> list[Scenario]:
+    """The scenarios of one suite ("lane", "recovery", "intersections") or of "all" on `towns`
+    (default: DEFAULT_TOWNS); recovery trials have no failures whatever `faults` says."""
     if suite == "all":
-        return [s for name in SUITES for s in suite_scenarios(name, seeds, faults, lane_m)]
+        return [s for name in SUITES for s in suite_scenarios(name, seeds, faults, lane_m, towns)]
     if suite == "lane":
-        return list(lane_scenarios(seeds, faults, lane_m))
+        return list(lane_scenarios(seeds, faults, lane_m, towns))
     if suite == "recovery":
-        return list(recovery_scenarios(seeds))
+        return list(recovery_scenarios(seeds, towns=towns))
     if suite == "intersections":
-        return list(intersection_scenarios(seeds, faults))
+        return list(intersection_scenarios(seeds, faults, towns))
     raise ValueError(f"unknown suite {suite!r}; choose from {SUITES + ('all',)}")

@@ -1,8 +1,9 @@
 """`lidarnav simulate`: drive the expert through a town and log the drive as a real car would.
 
-The town is a procedural one (an integer seed) or an OSM file. The world mesh is built from it,
-the expert drives a random route through its road graph, and every 10 Hz frame is written
-through `DriveWriter` (KITTI raw layout, map.osm, route.json, maneuvers.txt): the LiDAR scan,
+The town is a procedural training town (an integer seed), a named town (`sim.splits`: validation
+drives are simulated in dev towns; a test-split town is refused) or an OSM file. The world mesh
+is built from it, the expert drives a random route through its road graph, and every 10 Hz frame
+is written through `DriveWriter` (KITTI raw layout, map.osm, route.json, maneuvers.txt): the LiDAR scan,
 the OXTS packet from the simulated INS and GPS, and the expert's maneuver label. Nothing of the
 simulator's internal state goes into the log. A top-down PNG of the town with the driven path
 is written beside the drive.
@@ -22,6 +23,7 @@ import numpy as np
 from lidarnav.data.drive import DriveWriter
 from lidarnav.data.osm import read_osm
 from lidarnav.sim.driver import SEEK_SIDES, DriverParams, ExpertDriver, lane_path, random_route
+from lidarnav.sim import splits
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor
 from lidarnav.sim.town import TownSpec, write_town
@@ -81,13 +83,14 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     out = Path(out)
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
     rng_route, rng_driver, rng_imu, rng_gps, rng_lidar = streams
+    if splits.split_of(str(town)) == "test":
+        raise ValueError(f"town {town} is of the test split, which only reports: no drive is simulated there "
+                         f"(simulate training drives in train towns, validation drives in dev towns)")
     with tempfile.TemporaryDirectory() as tmp:
         if isinstance(town, int) or str(town).lstrip("-").isdigit():
             osm = write_town(Path(tmp) / "town.osm", int(town), "train", town_spec)
         else:
-            source = Path(town)
-            if not source.is_file():
-                raise FileNotFoundError(source)
+            source = splits.write_town(str(town), tmp)
             osm = source if source.suffix == ".osm" else _as_osm_xml(source, Path(tmp) / "town.osm")
         net = read_osm(osm)
         world = build_world(net, seed=seed)
@@ -139,7 +142,10 @@ def _run(args: argparse.Namespace) -> int:
 
 def add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="drive the expert through a town, write a KITTI-layout drive")
-    p.add_argument("--town", required=True, help="procedural town seed (integer) or an OSM file")
+    p.add_argument("--town", required=True,
+                   help="a procedural training town's seed (an integer), a named town (dev-<i>, track or a dev "
+                        "extract, for validation drives: `lidarnav drive --help` lists them) or an OSM file; "
+                        "the test split's towns are refused")
     p.add_argument("--km", type=float, required=True, help="kilometres to drive")
     p.add_argument("--out", required=True, help="drive folder to create")
     p.add_argument("--seed", type=int, default=0, help="world details, route, driver and sensor noise")

@@ -6,8 +6,9 @@ junctions, some streets end) and some blocks get a diagonal street, which makes 
 well under 90 degrees. Streets are straight or curved (a quadratic Bezier), all two-way, with
 widths varying by street; every third lattice line is a wider tertiary road. Houses line the
 residential streets (footprints as `building=house` ways). The same seed and kind always give the
-same file; `train_town`, `test_town` and `test_track` draw from separate seed streams, so
-training and test towns never coincide.
+same file; `train_town`, `dev_town`, `test_town` and `test_track` draw from separate seed streams
+(`KINDS`), so training, dev and test towns never coincide; the held-out test towns vary the street
+layout (`TEST_LAYOUTS`).
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ import numpy as np
 from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, Road, write_osm
 from lidarnav.sim.world import place_houses
 
-KINDS = {"train": 0, "test": 1, "track": 2}
+# the seed streams: training drives, dev towns (named test towns before the splits existed, so
+# their files are unchanged), the test track, and the held-out test towns that only report
+KINDS = {"train": 0, "dev": 1, "track": 2, "test": 3}
 ORIGIN = (48.2, 16.37)  # where towns are placed on the globe (lat, lon); only GPS sees it
 
 
@@ -41,6 +44,7 @@ class TownSpec:
     tertiary_width: tuple[float, float] = (7.5, 9.5)
     houses: bool = True
     vertex_spacing: float = 5.0  # metres between OSM nodes along a street
+    max_arms: int = 4  # streets a diagonal may bring a junction to (5 or more: fan junctions)
 
     def __post_init__(self) -> None:
         shares = {k: getattr(self, k) for k in ("curve_prob", "drop_prob", "diagonal_prob")}
@@ -88,7 +92,7 @@ def _streets(rng: np.random.Generator, spec: TownSpec):
         for i in range(spec.cols - 1):
             if rng.random() < spec.diagonal_prob:
                 a, b = (idx(i, j), idx(i + 1, j + 1)) if rng.random() < 0.5 else (idx(i + 1, j), idx(i, j + 1))
-                if g.degree(a) < 4 and g.degree(b) < 4:  # no junction of more than 4 streets
+                if g.degree(a) < spec.max_arms and g.degree(b) < spec.max_arms:
                     g.add_edge(a, b, main=False)
     return pts, [(a, b, g.edges[a, b]["main"]) for a, b in sorted(g.edges())]
 
@@ -153,16 +157,41 @@ def train_town(index: int, path: str | os.PathLike) -> Path:
     return write_town(path, index, "train")
 
 
+def dev_town(index: int, path: str | os.PathLike) -> Path:
+    """Dev town number `index`: the towns on which models and settings are chosen."""
+    return write_town(path, index, "dev")
+
+
+# The held-out test towns' street layouts, one per town in turn: a near-regular grid, many
+# diagonals (acute corners), curved streets, fan junctions of five or six arms, narrow roads, and
+# the default mix; 9 x 4 junctions, long enough for lane-stable routes of 500 m and with
+# fewer junctions than the default town (7 x 6).
+TEST_LAYOUTS = {
+    "grid": TownSpec(cols=9, rows=4, shear_deg=5.0, jitter=4.0, warp=5.0, curve_prob=0.05, diagonal_prob=0.0),
+    "diagonals": TownSpec(cols=9, rows=4, diagonal_prob=0.5),
+    "curved": TownSpec(cols=9, rows=4, warp=30.0, curve_prob=0.8, curve_bulge=0.22, diagonal_prob=0.05),
+    "fan": TownSpec(cols=9, rows=4, diagonal_prob=0.6, max_arms=6),
+    "narrow": TownSpec(cols=9, rows=4, residential_width=(4.5, 5.5), tertiary_width=(6.0, 7.0)),
+    "mixed": TownSpec(cols=9, rows=4),
+}
+
+
+def test_layout(index: int) -> str:
+    """The street layout of test town `index` (TEST_LAYOUTS, in turn)."""
+    return list(TEST_LAYOUTS)[index % len(TEST_LAYOUTS)]
+
+
 def test_town(index: int, path: str | os.PathLike) -> Path:
-    """Test town number `index` (a seed stream disjoint from the training towns)."""
-    return write_town(path, index, "test")
+    """Held-out test town number `index` (its own seed stream; layout `test_layout(index)`)."""
+    return write_town(path, index, "test", TEST_LAYOUTS[test_layout(index)])
 
 
 def test_track(path: str | os.PathLike) -> Path:
-    """The named test track: a fixed compact town with at least 8 junctions."""
+    """The named test track: a fixed compact town with at least 8 junctions (a dev town)."""
     return write_town(path, 0, "track", TRACK_SPEC)
 
 
 # named like tests, but they make towns: keep pytest from collecting them where imported
 test_town.__test__ = False
 test_track.__test__ = False
+test_layout.__test__ = False
