@@ -32,7 +32,7 @@ THIN = LidarConfig(azimuth_steps=60)  # a thin scan keeps the loop quick
 
 @pytest.fixture(scope="module")
 def town(tmp_path_factory):
-    osm = write_town(tmp_path_factory.mktemp("town") / "tiny.osm", 0, "test", TownSpec(cols=3, rows=3, houses=False))
+    osm = write_town(tmp_path_factory.mktemp("town") / "tiny.osm", 0, "dev", TownSpec(cols=3, rows=3, houses=False))
     return Town.load(osm, THIN)
 
 
