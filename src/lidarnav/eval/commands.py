@@ -408,7 +408,7 @@ def _demo(args: argparse.Namespace) -> int:
         print(note)
     scenarios = list(suite_scenarios("lane", 1, DEMO_FAILURES, args.lane_m))
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
-    data["note"] = note + (f" Lane-stable, {args.lane_m:g} m on test town 0, a LiDAR blackout (no returns) of "
+    data["note"] = note + (f" Lane-stable, {args.lane_m:g} m on dev town 0, a LiDAR blackout (no returns) of "
                            f"{DEMO_FAILURES.frames} frames every {DEMO_FAILURES.every_m:g} m.")
     print(suite_tables(data["results"]))
     print(throughput_line(data))
@@ -485,7 +485,7 @@ def add_report(sub: argparse._SubParsersAction) -> None:
 
 def add_demo(sub: argparse._SubParsersAction) -> None:
     """`lidarnav demo`: the reduced suite with the shipped checkpoint."""
-    p = sub.add_parser("demo", help="lane-stable with LiDAR failures, three fusions, on a built-in test town")
+    p = sub.add_parser("demo", help="lane-stable with LiDAR failures, three fusions, on a built-in dev town (dev-0)")
     p.add_argument("--checkpoint", help=f"policy checkpoint (default: the shipped {SHIPPED_CHECKPOINT.name})")
     p.add_argument("--lane-m", type=float, default=300.0, help="metres per run (default %(default)s)")
     p.add_argument("--out", default="demo-report", metavar="DIR", help="report folder (default %(default)s)")

@@ -150,7 +150,8 @@ def add_probe(sub: argparse._SubParsersAction) -> None:
     """`lidarnav probe`: a policy's centring and heading gains."""
     p = sub.add_parser("probe", help="a policy's command against lateral offset and yaw on straight lanes")
     p.add_argument("--checkpoint", required=True, metavar="CKPT")
-    p.add_argument("--town", default="test-0", help="test-<i>, track or an OSM file (default %(default)s)")
+    p.add_argument("--town", default="dev-0", help="a town (`lidarnav drive --help` names them) or an OSM file; "
+                                                  "choose on dev towns (default %(default)s)")
     p.add_argument("--spots", type=int, default=4, help="straight stretches to probe (default %(default)s)")
     p.add_argument("--offsets", type=float, nargs="+", default=list(DEFAULT_OFFSETS), metavar="M")
     p.add_argument("--yaws", type=float, nargs="+", default=list(DEFAULT_YAWS_DEG), metavar="DEG")
