@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import bz2
 import gzip
+import logging
 import math
 import os
 import re
@@ -20,6 +21,8 @@ from typing import Iterable, Sequence
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
+
+log = logging.getLogger(__name__)
 
 # WGS84 ellipsoid
 _A = 6378137.0
@@ -133,13 +136,19 @@ class RoadNetwork:
         Nodes are the OSM node ids where roads meet or end, with attributes x, y (metres). Each
         edge follows one road between two such nodes, with attributes length (m), geometry ([K, 2]
         metres, from the edge's tail to its head), way_id, highway, width, name and oneway. Two-way
-        roads give an edge in each direction; one-way roads only along their direction.
+        roads give an edge in each direction; one-way roads only along their direction. Roads that
+        cannot be driven honestly (`unroutable`) are left out, with a warning naming them.
         """
         import networkx as nx
 
         uses = node_uses(self.roads)
         g = nx.MultiDiGraph()
+        left_out: dict[str, list[int]] = {}
         for r in self.roads:
+            why = unroutable(r.tags)
+            if why:
+                left_out.setdefault(why, []).append(r.way_id)
+                continue
             ids = r.nodes.tolist()
             cut = [i for i, n in enumerate(ids) if i in (0, len(ids) - 1) or uses[n] > 1]
             for a, b in zip(cut[:-1], cut[1:]):
@@ -154,7 +163,22 @@ class RoadNetwork:
                                highway=r.highway, width=r.width, name=r.name, oneway=r.oneway)
                     if r.oneway:
                         break
+        for why, ids in left_out.items():
+            shown = ", ".join(map(str, ids[:12])) + (f" and {len(ids) - 12} more" if len(ids) > 12 else "")
+            log.warning("left out of the routes: %d way(s) %s (%s)", len(ids), why, shown)
         return g
+
+
+def unroutable(tags: dict[str, str]) -> str | None:
+    """Why a drivable way is kept out of the routing graph, or None: a tunnel (the world is built
+    on the ground, so a car would drive it through the buildings and terrain above), or a road
+    closed to cars (access=no / private, unless motor_vehicle or motorcar opens it)."""
+    if tags.get("tunnel", "no") != "no":
+        return f"in a tunnel (tunnel={tags['tunnel']}: the world has no tunnels)"
+    key = next((k for k in ("motorcar", "motor_vehicle", "access") if k in tags), None)
+    if key and tags[key] in ("no", "private"):
+        return f"closed to cars ({key}={tags[key]})"
+    return None
 
 
 def node_uses(roads: list[Road]) -> dict[int, int]:

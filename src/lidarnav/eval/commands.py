@@ -422,7 +422,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("drive", help="closed-loop evaluation suites in the simulator")
     p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
                    help="policy checkpoint (repeat for several models)")
-    p.add_argument("--expert", action="store_true", help="add the expert reference row (true pose, not learned)")
+    p.add_argument("--expert", action=argparse.BooleanOptionalAction, default=True,
+                   help="the expert reference row beside the policies (true pose, not learned; it casts no LiDAR, "
+                        "so it costs little; default on, --no-expert leaves it out)")
     p.add_argument("--expert-timing-error", type=float, default=0.0, metavar="M",
                    help="the expert row steers from a pose placed M m early or late along the road (a slowly "
                         "wandering error): how precisely turns must be placed (implies --expert)")

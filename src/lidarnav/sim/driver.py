@@ -5,12 +5,13 @@ expert drives: each road's centre line shifted right to the middle of the right 
 roads; one-way roads are driven on their centre), joined at each junction by a transition curve
 (clothoid-arc-clothoid, or a quintic for an S-bend) between points `corner_m` back and ahead of
 it whose curvature rises from zero and falls back to zero (see `_bridge`), so a car can drive
-it. The expert is a pure-pursuit controller aiming at the lane centre whose steering carries an
-Ornstein-Uhlenbeck disturbance (a human's hand is not exact): the car drifts off the centre and
-the expert steers it back, so the logged curvature holds the recoveries a policy must learn. (A
-disturbance of the pursuit *target* instead would make the car follow an unobservable offset
-path: its labels carry almost no centring signal, and a policy trained on them ignores lateral
-offset.) The speed follows a profile that slows for the path's curvature (lateral-acceleration
+it; roads of a few metres inside a junction are bridged over, and what still bends sharper than
+the car steers (the kinks of OSM polylines) is smoothed (`_ease`). The expert is a pure-pursuit
+controller aiming at the lane centre whose steering carries an Ornstein-Uhlenbeck disturbance
+(a human's hand is not exact): the car drifts off the centre and the expert steers it back, so
+the logged curvature holds the recoveries a policy must learn. (A disturbance of the pursuit
+*target* instead would make the car follow an unobservable offset path: its labels carry almost
+no centring signal, and a policy trained on them ignores lateral offset.) The speed follows a profile that slows for the path's curvature (lateral-acceleration
 limit, braking ahead).
 
 Every frame gets a maneuver label, as an annotator would give it: `turn` from `turn_before` m
@@ -132,6 +133,15 @@ _RAMP_M = 1.0  # a bridge's cost: its peak curvature + this x its steepest curva
 # leave a few metres of it between them; a smaller share (0.4 before) bound the sharpest corners
 # (cuts of 33-35 m on roads of 75-80 m) and turned them tighter than corner_m
 _MAX_CUT_SHARE = 0.48
+# the lane path is eased (`_ease`) where it turns sharper than this over EASE_WINDOW_M m: above the
+# bridges' own peaks (0.145 1/m at 145 deg, 0.156 over 4 m resampled), so that the paths of the
+# procedural towns stay as they are, and under the car's 0.2 (VehicleParams.max_curvature), the
+# rest left for the pursuit to catch up
+EASE_CURVATURE = 0.165
+EASE_WINDOW_M = 4.0
+# a road shorter than this between two others (a link inside a junction of a dual carriageway, a
+# node a few metres off: real OSM) is no lane: one bridge spans it, and its junctions are one passage
+SHORT_ROAD_M = 9.0
 
 
 def _quintic_bridge(p0, d0, p1, d1, step: float) -> tuple[np.ndarray, float]:
@@ -235,6 +245,33 @@ def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([np.interp(si, s, xy[:, 0]), np.interp(si, s, xy[:, 1])], axis=1), si
 
 
+def _ease(xy: np.ndarray, step: float, max_curvature: float, window: float, rounds: int = 400) -> np.ndarray:
+    """An evenly sampled polyline (spacing `step`) smoothed where it bends sharper than a car steers:
+    while the heading turns by more than `max_curvature` x `window` over some `window` m, the
+    points there (and `window` m either side) are averaged with their neighbours (1/4, 1/2, 1/4),
+    which spreads a kink over the metres the curvature limit needs; the end points stay. A path
+    within the limit is returned as it is. OSM ways are polylines with kinks at their vertices and
+    junctions of very short roads, where real carriageways are smooth."""
+    n = max(int(round(window / step)), 1)
+    original = xy
+    for _ in range(rounds):
+        if len(xy) <= n + 2:
+            break
+        d = np.diff(xy, axis=0)
+        h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        sharp = np.abs(h[n:] - h[:-n]) > max_curvature * n * step  # segment windows i .. i + n
+        if not sharp.any():
+            break
+        hit = np.zeros(len(xy), dtype=bool)
+        hit[np.flatnonzero(sharp) + n // 2 + 1] = True
+        hit = np.convolve(hit, np.ones(3 * n + 1), mode="same") > 0
+        hit[[0, -1]] = False
+        i = np.flatnonzero(hit)
+        xy = xy.copy() if xy is original else xy
+        xy[i] = 0.25 * xy[i - 1] + 0.5 * xy[i] + 0.25 * xy[i + 1]
+    return xy
+
+
 def lane_offset(edge: dict) -> float:
     """Distance (m) from the road centre line to the driven lane centre, right positive."""
     return 0.0 if edge["oneway"] else edge["width"] / 4.0
@@ -247,24 +284,30 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     At a junction each road is cut `corner_m` m (at most `_MAX_CUT_SHARE` of its length) from the node, and
     the gap is bridged by `_bridge`; a sharper turn gets a longer bridge (corner_m scales
     with tan(turn / 2), so the turn radius stays about corner_m, on the inside lane of a right
-    turn too).
+    turn too). Roads shorter than `SHORT_ROAD_M` inside the route are spanned by the bridge of
+    their junction, which counts as one passage. Where the path still turns sharper than
+    `EASE_CURVATURE` (kinks of OSM polylines), it is eased (`_ease`).
     """
     if len(nodes) < 2:
         raise ValueError("a route needs at least two nodes")
     edges = [_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
-    lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in edges]
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
-    turns = [_turn(a, b) for a, b in zip(edges[:-1], edges[1:])]
+    # the roads driven as lanes: a road under SHORT_ROAD_M between two others is bridged over
+    kept = [i for i, length in enumerate(lengths) if i in (0, len(edges) - 1) or length >= SHORT_ROAD_M]
+    roads = [edges[i] for i in kept]
+    lanes = [_offset_right(e["geometry"], lane_offset(e)) for e in roads]
+    turns = [_turn(a, b) for a, b in zip(roads[:-1], roads[1:])]
     # a right turn's lane lies inside the corner: cut further back, so that it keeps the radius
     inside = [0.5 * (lane_offset(a) + lane_offset(b)) if t < 0 else 0.0
-              for a, b, t in zip(edges[:-1], edges[1:], turns)]
+              for a, b, t in zip(roads[:-1], roads[1:], turns)]
     cut = [(corner_m + d) * max(1.0, math.tan(min(abs(t), 2.6) / 2.0)) for t, d in zip(turns, inside)]
-    pieces, centre, junctions = [], [], []
+    pieces, junctions = [], []
     for i, lane in enumerate(lanes):
-        start = min(cut[i - 1], _MAX_CUT_SHARE * lengths[i]) if i > 0 else 0.0
-        end = lengths[i] - (min(cut[i], _MAX_CUT_SHARE * lengths[i]) if i < len(turns) else 0.0)
+        length = lengths[kept[i]]
+        start = min(cut[i - 1], _MAX_CUT_SHARE * length) if i > 0 else 0.0
+        end = length - (min(cut[i], _MAX_CUT_SHARE * length) if i < len(turns) else 0.0)
         # the lane polyline's length differs from the centre line's by the offset at bends
-        scale = float(np.linalg.norm(np.diff(lane, axis=0), axis=1).sum()) / lengths[i]
+        scale = float(np.linalg.norm(np.diff(lane, axis=0), axis=1).sum()) / length
         piece = _cut(lane, start * scale, end * scale)
         if pieces:
             prev = pieces[-1]
@@ -272,18 +315,24 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
                              _direction(piece, False, 2.0), step)
             pieces.append(bridge)
         pieces.append(piece)
-        centre.append(edges[i]["geometry"] if i == 0 else edges[i]["geometry"][1:])
+    centre = np.vstack([edges[0]["geometry"]] + [e["geometry"][1:] for e in edges[1:]])
     joined = np.vstack(pieces)
     s_joined = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(joined, axis=0), axis=1))])
     xy, s = _resample(joined, step)
+    eased = _ease(xy, step, EASE_CURVATURE, EASE_WINDOW_M)
+    if eased is not xy:  # smoothed: its spacing is no longer even
+        xy, s = _resample(eased, step)
     d = np.diff(xy, axis=0)
     heading = np.arctan2(d[:, 1], d[:, 0])
     heading = np.append(heading, heading[-1])
-    path = LanePath(list(nodes), xy, s, heading, np.zeros(len(s)), [], np.vstack(centre))
+    path = LanePath(list(nodes), xy, s, heading, np.zeros(len(s)), [], centre)
     # arc length along the built path at the middle of each bridge (pieces alternate lane, bridge):
     # the centre-line lengths overstate it, since every corner is cut
     along = s_joined[np.cumsum([len(p) for p in pieces]) - 1]
-    for k, node in enumerate(nodes[1:-1]):
+    for k, (a, b) in enumerate(zip(kept[:-1], kept[1:])):
+        # one passage per bridge, placed at its junction's node (the middle of several joined by short roads)
+        group = nodes[a + 1:b + 1]
+        node = group[(len(group) - 1) // 2]
         nx_, ny_ = graph.nodes[node]["x"], graph.nodes[node]["y"]
         s_hint = min(0.5 * (along[2 * k] + along[2 * k + 1]), float(s[-1]))
         sj, _, _ = path.project(nx_, ny_, s_hint, window=(-30.0, 30.0))
