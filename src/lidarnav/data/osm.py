@@ -23,6 +23,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 log = logging.getLogger(__name__)
+_LEFT_OUT_SAID: set[tuple[str, tuple[int, ...]]] = set()  # the roads left out that were warned of
 
 # WGS84 ellipsoid
 _A = 6378137.0
@@ -137,7 +138,7 @@ class RoadNetwork:
         edge follows one road between two such nodes, with attributes length (m), geometry ([K, 2]
         metres, from the edge's tail to its head), way_id, highway, width, name and oneway. Two-way
         roads give an edge in each direction; one-way roads only along their direction. Roads that
-        cannot be driven honestly (`unroutable`) are left out, with a warning naming them.
+        cannot be driven honestly (`unroutable`) are left out, with a warning naming them (once).
         """
         import networkx as nx
 
@@ -165,7 +166,10 @@ class RoadNetwork:
                         break
         for why, ids in left_out.items():
             shown = ", ".join(map(str, ids[:12])) + (f" and {len(ids) - 12} more" if len(ids) > 12 else "")
-            log.warning("left out of the routes: %d way(s) %s (%s)", len(ids), why, shown)
+            said = (why, tuple(ids)) in _LEFT_OUT_SAID  # a network's graph is built by several readers
+            _LEFT_OUT_SAID.add((why, tuple(ids)))
+            log.log(logging.DEBUG if said else logging.WARNING, "left out of the routes: %d way(s) %s (%s)",
+                    len(ids), why, shown)
         return g
 
 

@@ -245,7 +245,7 @@ def _resample(xy: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([np.interp(si, s, xy[:, 0]), np.interp(si, s, xy[:, 1])], axis=1), si
 
 
-def _ease(xy: np.ndarray, step: float, max_curvature: float, window: float, rounds: int = 400) -> np.ndarray:
+def _ease(xy: np.ndarray, step: float, max_curvature: float, window: float, rounds: int = 1500) -> np.ndarray:
     """An evenly sampled polyline (spacing `step`) smoothed where it bends sharper than a car steers:
     while the heading turns by more than `max_curvature` x `window` over some `window` m, the
     points there (and `window` m either side) are averaged with their neighbours (1/4, 1/2, 1/4),
