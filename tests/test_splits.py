@@ -122,3 +122,43 @@ def test_a_town_without_a_junction_is_refused_for_the_intersections_suite_by_nam
     osm = _square_town(tmp_path / "block.osm")
     with pytest.raises(SystemExit, match=r"town .*block\.osm cannot hold the intersections suite: .*no junction"):
         main(["drive", "--town", str(osm), "--suite", "intersections", "--expert", "--seeds", "1"])
+
+
+def test_recovery_starts_lie_on_straight_wide_stretches_clear_of_junctions(tmp_path):
+    from lidarnav.data.osm import street_count
+    from lidarnav.eval import scenarios
+
+    graph = read_osm(splits.write_town("dev-1", tmp_path)).graph()
+    path, start, census = scenarios.recovery_start(graph, np.random.default_rng(3), 300.0)
+    stretch = (path.s >= start) & (path.s <= start + scenarios.RECOVERY_AHEAD_M)
+    assert np.abs(path.curvature[stretch]).max() <= scenarios.RECOVERY_MAX_CURVATURE
+    near = [j.s for j in path.junctions if street_count(graph, j.node) >= 3
+            and start - scenarios.RECOVERY_BEHIND_M <= j.s <= start + scenarios.RECOVERY_AHEAD_M]
+    assert not near and start + scenarios.RECOVERY_AHEAD_M <= path.length
+    assert census["offered"] == scenarios.RECOVERY_CANDIDATES
+    assert census["kept"] + sum(census["rejected"].values()) == census["offered"]
+
+
+def test_a_town_of_narrow_roads_offers_no_recovery_start_and_says_why(tmp_path):
+    from lidarnav.eval.scenarios import Scenario, recovery_scenarios
+
+    osm = town.write_town(tmp_path / "lanes.osm", 0, "train", TownSpec(residential_width=(4.0, 4.5),
+                                                                       tertiary_width=(4.0, 4.5), houses=False))
+    sc = next(recovery_scenarios(1, towns=[str(osm)]))
+    assert isinstance(sc, Scenario) and sc.town == str(osm)
+    with pytest.raises(ValueError, match=r"lanes\.osm cannot hold the recovery suite: none of its 16 .*narrow 1[0-9]"):
+        sc.plan(read_osm(osm).graph())
+
+
+def test_a_tour_visits_a_fixed_subset_of_a_large_towns_junctions_within_its_length(tmp_path):
+    from lidarnav.eval import scenarios
+    from lidarnav.sim.driver import lane_path
+
+    graph = read_osm(splits.write_town("test-0", tmp_path)).graph()
+    targets = scenarios.tour_targets(graph, "test-0")
+    assert len(targets) == scenarios.TOUR_JUNCTIONS and targets == scenarios.tour_targets(graph, "test-0")
+    assert targets != scenarios.tour_targets(graph, "test-1")  # another town's name, another subset
+    tour = scenarios.junction_tour(graph, np.random.default_rng(0), targets)
+    longest = max(e["length"] for _, _, e in graph.edges(data=True))
+    assert lane_path(graph, tour).length <= scenarios.TOUR_MAX_M + longest
+    assert len(set(tour) & targets) >= scenarios.TOUR_JUNCTIONS // 2
