@@ -33,7 +33,7 @@ import numpy as np
 from lidarnav.data.osm import street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
-from lidarnav.sim.driver import DriverParams, LanePath, _edge, drivable_core, lane_path, random_route
+from lidarnav.sim.driver import DriverParams, LanePath, drivable_core, lane_path, random_route, road_edge
 from lidarnav.sim.faults import FaultConfig
 from lidarnav.sim import splits
 
@@ -149,7 +149,7 @@ def recovery_start(graph, rng: np.random.Generator, length_m: float) -> tuple[La
             reason = "junction"
         elif np.abs(path.curvature[stretch]).max() > RECOVERY_MAX_CURVATURE:
             reason = "curved"
-        elif _edge(graph, path.nodes[road], path.nodes[road + 1])["width"] < RECOVERY_MIN_WIDTH:
+        elif road_edge(graph, path.nodes[road], path.nodes[road + 1])["width"] < RECOVERY_MIN_WIDTH:
             reason = "narrow"
         else:
             census["kept"] += 1
@@ -222,7 +222,7 @@ def junction_tour(graph, rng: np.random.Generator, targets: set[int] | None = No
             near = [min(dist[v].get(j, math.inf) for j in todo) for v in options]
             options = [v for v, d in zip(options, near) if d == min(near)]
         prev, node = node, options[int(rng.integers(len(options)))]
-        metres += _edge(graph, prev, node)["length"]
+        metres += road_edge(graph, prev, node)["length"]
         route.append(node)
         todo.discard(node)
     return route

@@ -90,7 +90,7 @@ class LanePath:
                 float(d[0] * rel[1] - d[1] * rel[0]), math.atan2(d[1], d[0]))
 
 
-def _edge(graph, u: int, v: int) -> dict:
+def road_edge(graph, u: int, v: int) -> dict:
     """The shortest of the parallel edges u -> v."""
     data = graph.get_edge_data(u, v)
     if not data:
@@ -290,7 +290,7 @@ def lane_path(graph, nodes: list[int], step: float = 0.5, corner_m: float = 9.0,
     """
     if len(nodes) < 2:
         raise ValueError("a route needs at least two nodes")
-    edges = [_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
+    edges = [road_edge(graph, u, v) for u, v in zip(nodes[:-1], nodes[1:])]
     lengths = [float(np.linalg.norm(np.diff(e["geometry"], axis=0), axis=1).sum()) for e in edges]
     # the roads driven as lanes: a road under SHORT_ROAD_M between two others is bridged over
     kept = [i for i, length in enumerate(lengths) if i in (0, len(edges) - 1) or length >= SHORT_ROAD_M]
@@ -353,7 +353,7 @@ def _turn(into: dict, out_of: dict) -> float:
 
 def junction_turn(graph, u: int, v: int, w: int) -> float:
     """The turn (rad, left +) of a route u -> v -> w at node v."""
-    return _turn(_edge(graph, u, v), _edge(graph, v, w))
+    return _turn(road_edge(graph, u, v), road_edge(graph, v, w))
 
 
 def drivable_core(graph):
@@ -421,7 +421,7 @@ def random_route(graph, rng: np.random.Generator, length_m: float, start: int | 
             options = _towards_corner(options, prev, node, todo, hops)
             todo = todo or set(corners)
         nxt = options[int(rng.integers(len(options)))]
-        total += _edge(graph, node, nxt)["length"]
+        total += road_edge(graph, node, nxt)["length"]
         prev, node = node, nxt
         route.append(node)
     return route
