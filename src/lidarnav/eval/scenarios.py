@@ -181,12 +181,22 @@ def straightest_start(path: LanePath, ahead: float, avoid: Sequence[float] = (),
     return float(s[int(np.argmin(peak))])
 
 
+def tour_area(graph) -> set[int]:
+    """The nodes a junction tour may drive through: the largest part of the drivable core in which
+    every node can reach every other along the roads' directions (one-way streets can trap a walk
+    elsewhere; a town of two-way streets keeps its whole core)."""
+    import networkx as nx
+
+    directed = nx.DiGraph(graph.subgraph(drivable_core(graph).nodes))
+    return max(nx.strongly_connected_components(directed), key=len)
+
+
 def tour_targets(graph, town: str) -> set[int]:
-    """The junctions (>= 3 streets in the drivable core) a tour of `town` visits: all of them, or
-    where there are more than `TOUR_JUNCTIONS`, a subset of that many fixed by the town's name.
-    ValueError for a town without a junction."""
-    core = drivable_core(graph)
-    junctions = sorted(n for n in core if core.degree(n) >= 3)
+    """The junctions (>= 3 streets in the drivable core) of the tour area a tour of `town` visits:
+    all of them, or where there are more than `TOUR_JUNCTIONS`, a subset of that many fixed by
+    the town's name. ValueError for a town without a junction."""
+    core, area = drivable_core(graph), tour_area(graph)
+    junctions = sorted(n for n in area if core.degree(n) >= 3)
     if not junctions:
         raise ValueError("its road graph has no junction")
     if len(junctions) <= TOUR_JUNCTIONS:
@@ -197,24 +207,25 @@ def tour_targets(graph, town: str) -> set[int]:
 
 def junction_tour(graph, rng: np.random.Generator, targets: set[int] | None = None,
                   max_m: float = TOUR_MAX_M) -> list[int]:
-    """A walk over the graph that passes every junction of `targets` (default: every junction, a
-    node of >= 3 streets) that it can reach, never turning back, in at most about `max_m` metres.
+    """A walk over the tour area (`tour_area`) that passes every junction of `targets` (default:
+    every junction there, a node of >= 3 streets) that it can reach, never turning back, in at most
+    about `max_m` metres.
 
     At each node it takes the next road towards the nearest target not yet passed, by the roads'
-    directions (ties drawn from rng); a target no next road can reach is given up. The walk ends
-    when all are passed, one road beyond the last junction, or past `max_m`.
+    directions (ties drawn from rng); a target no next road can reach (without turning back) is
+    given up. The walk ends when all are passed, one road beyond the last junction, or past `max_m`.
     """
     import networkx as nx
 
-    core = drivable_core(graph)
-    junctions = {n for n in core if core.degree(n) >= 3}
-    targets = junctions if targets is None else set(targets)
-    dist = dict(nx.all_pairs_shortest_path_length(nx.DiGraph(graph.subgraph(core.nodes))))
-    node = min(targets or core)
+    core, area = drivable_core(graph), tour_area(graph)
+    junctions = {n for n in area if core.degree(n) >= 3}
+    targets = junctions if targets is None else set(targets) & area
+    dist = dict(nx.all_pairs_shortest_path_length(nx.DiGraph(graph.subgraph(area))))
+    node = min(targets or area)
     route, prev, todo, metres = [node], None, targets - {node}, 0.0
     # junction passages are interior route nodes: keep going one road past the last junction
     while metres < max_m:
-        options = sorted(v for v in graph.successors(node) if v in core and v not in (prev, node))
+        options = sorted(v for v in graph.successors(node) if v in area and v not in (prev, node))
         todo = {j for j in todo if any(j in dist[v] for v in options)}
         if not options or (not todo and route[-1] not in junctions):
             break
