@@ -139,11 +139,15 @@ def test_route_maps_over_krems():
     lat, lon = net.projection.to_latlon(xy[:, 0], xy[:, 1])
     route_latlon = np.stack([lat, lon], axis=1)
     mapper = RouteMapper(KREMS, route_latlon, CFG)
-    # drive along the route: fixes at its vertices, yaw along the next segment
-    idx = np.arange(0, len(xy) - 1, max(1, (len(xy) - 1) // 8))
-    heading = np.arctan2(*(xy[idx + 1] - xy[idx])[:, ::-1].T)
-    maps = mapper.render(lat[idx], lon[idx], heading)
-    assert maps.shape == (len(idx), 2, 64, 64) and maps.dtype == np.uint8
+    # drive along the route: a fix every 10 m (fixes are matched to the route in driving order,
+    # each within 60 m of the last), yaw along the route
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    at = np.arange(0.0, s[-1] - 1.0, 10.0)
+    fx, fy = np.interp(at, s, xy[:, 0]), np.interp(at, s, xy[:, 1])
+    heading = np.arctan2(np.interp(at + 1.0, s, xy[:, 1]) - fy, np.interp(at + 1.0, s, xy[:, 0]) - fx)
+    lat, lon = net.projection.to_latlon(fx, fy)
+    maps = mapper.render(lat, lon, heading)
+    assert maps.shape == (len(at), 2, 64, 64) and maps.dtype == np.uint8
     centre = maps[:, :, 30:34, 30:34]
     assert np.all(centre[:, ROAD_CHANNEL].max(axis=(1, 2)) == 255)  # the car is on a road
     assert np.all(centre[:, ROUTE_CHANNEL].max(axis=(1, 2)) == 255)  # and on its route
