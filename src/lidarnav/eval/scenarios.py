@@ -105,7 +105,7 @@ class Scenario:
 def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: int = 64) -> LanePath:
     """A route that goes through junctions without turning (at most metrics.TURN_ANGLE), so that
     it asks for lane keeping only: the first of `tries` random walks at least `length_m` m
-    long, else the longest of them."""
+    long; ValueError, saying how long the longest was, when none is."""
     best = None
     for _ in range(tries):
         nodes = random_route(graph, rng, length_m, max_turn=metrics.TURN_ANGLE)
@@ -119,6 +119,13 @@ def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: in
     if best is None:
         raise ValueError("the road graph has no road to drive straight along")
     raise ValueError(f"no lane-stable route of {length_m:.0f} m (the longest of {tries} tries: {best.length:.0f} m)")
+
+
+def _distance_to(xy: np.ndarray, p: np.ndarray) -> float:
+    """Distance (m) from point p to the polyline xy [N, 2]."""
+    a, ab = xy[:-1], np.diff(xy, axis=0)
+    t = np.clip(((p - a) * ab).sum(1) / np.maximum((ab ** 2).sum(1), 1e-12), 0.0, 1.0)
+    return float(np.linalg.norm(a + t[:, None] * ab - p, axis=1).min())
 
 
 def recovery_start(graph, rng: np.random.Generator, length_m: float) -> tuple[LanePath, float, dict]:
@@ -142,14 +149,16 @@ def recovery_start(graph, rng: np.random.Generator, length_m: float) -> tuple[La
         junctions = [s for s, node in ends + [(j.s, j.node) for j in path.junctions] if street_count(graph, node) >= 3]
         start = straightest_start(path, RECOVERY_AHEAD_M, avoid=junctions, behind=RECOVERY_BEHIND_M)
         stretch = (path.s >= start) & (path.s <= start + RECOVERY_AHEAD_M)
-        road = sum(j.s <= start for j in path.junctions)  # the route's road the start lies on
+        roads = [road_edge(graph, u, v) for u, v in zip(path.nodes[:-1], path.nodes[1:])]
+        at = path.at(start)[0]  # the route's road the start lies on: the one whose centre line is nearest
+        road = min(roads, key=lambda e: _distance_to(e["geometry"], at))
         if start + RECOVERY_AHEAD_M > path.length - 12.0:
             reason = "short"
         elif any(start - RECOVERY_BEHIND_M <= s <= start + RECOVERY_AHEAD_M for s in junctions):
             reason = "junction"
         elif np.abs(path.curvature[stretch]).max() > RECOVERY_MAX_CURVATURE:
             reason = "curved"
-        elif road_edge(graph, path.nodes[road], path.nodes[road + 1])["width"] < RECOVERY_MIN_WIDTH:
+        elif road["width"] < RECOVERY_MIN_WIDTH:
             reason = "narrow"
         else:
             census["kept"] += 1
