@@ -38,6 +38,7 @@ from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState
 from lidarnav.sim.world import World, build_world
 
 NO_RETURNS = np.zeros((0, 4), dtype=np.float32)  # the scan handed to a controller that reads none
+REFERENCE_LOOKAHEAD_M = 6.0  # the expert reference's shortest pursuit lookahead (ExpertReference)
 
 
 @dataclass(frozen=True)
@@ -117,12 +118,15 @@ class ExpertReference:
     correlation length timing_length m): an expert that places its turns that much early or late,
     which shows how precisely a controller must know where a junction is (a map placed by the
     GPS alone knows it to about the GPS error). It steers by the true pose alone, so no LiDAR scan
-    is cast for it.
+    is cast for it. Its pursuit looks at least `REFERENCE_LOOKAHEAD_M` ahead: with the drives' 4 m,
+    at the recovery suite's 5 m/s, the car's steering-rate limit turns a 30 deg start into a weave
+    of +-30 deg that never settles (0 of 12 recovered on six towns; 12 of 12 at 6 m).
     """
 
     reads_lidar = False
 
-    def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0), timing_sigma: float = 0.0,
+    def __init__(self, params: DriverParams = DriverParams(steer_noise_std=0.0, min_lookahead=REFERENCE_LOOKAHEAD_M),
+                 timing_sigma: float = 0.0,
                  timing_length: float = 30.0) -> None:
         if timing_sigma < 0 or not timing_length > 0:
             raise ValueError("timing_sigma must be >= 0 m and timing_length > 0 m")
