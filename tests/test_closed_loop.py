@@ -15,6 +15,7 @@ from lidarnav.data.labels import LabelConfig  # noqa: E402
 from lidarnav.deploy import Runtime  # noqa: E402
 from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyController, Shadow, Town,  # noqa: E402
                                        episode_metrics, run_episode)
+from lidarnav.eval import metrics  # noqa: E402
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
 from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start  # noqa: E402
@@ -239,6 +240,19 @@ def test_recovery_trial_of_the_reference_is_scored_and_plotted(town, path, tmp_p
     assert rec["recovery"]["success"] and 0.0 < rec["recovery"]["time_s"] < 6.0
     md = write_report({"results": [rec], "towns": {"tiny": []}}, tmp_path / "report")
     assert "## Recovery" in md.read_text() and (tmp_path / "report" / "recovery-00.png").exists()
+
+
+def test_a_recovery_trial_ends_once_decided_and_is_scored_as_the_whole_trial(town, path):
+    from lidarnav.eval.scenarios import RECOVERY_CONFIG
+
+    start, rotation = straightest_start(path, 60.0), math.radians(10.0)
+    short, whole = (run_episode(town, path, ExpertReference(), seed=0, config=config, start_s=start,
+                                rotation=rotation, duration_s=12.0)
+                    for config in (RECOVERY_CONFIG, replace(RECOVERY_CONFIG, stop_when_stable=False)))
+    assert len(short.t) < len(whole.t) and np.array_equal(short.offset, whole.offset[:len(short.t)])
+    time_s = metrics.recovery_time(whole.t, whole.offset, whole.heading_error)
+    assert metrics.recovery_time(short.t, short.offset, short.heading_error) == time_s
+    assert short.t[-1] - short.t[0] == pytest.approx(time_s + metrics.STABLE_HOLD)
 
 
 TIMING = ("wall_s", "realtime_factor", "latency_ms_median")

@@ -110,3 +110,42 @@ def test_expert_drives_every_move_through_west_oaklands_worst_junctions(west_oak
         path = lane_path(g, route)
         assert not _expert_interventions(path), f"route {route}"
         assert np.abs(path.curvature).max() < VehicleParams().max_curvature
+
+
+# Monaco's hairpins, where the expert left the road on the first test-split tours: left turns of
+# 147 and 152 deg whose lane paths bend at 0.32 and 0.38 1/m, beyond the car's 0.2 1/m
+MONACO_HAIRPINS = (25238712, 252420413)
+
+
+def test_monacos_hairpins_are_left_out_of_its_tour_and_said_so(tmp_path, caplog, monkeypatch):
+    from lidarnav.data.osm import read_osm
+    from lidarnav.eval.scenarios import hairpins, junction_tour, tour_area, tour_targets
+    from lidarnav.sim.driver import junction_turn
+
+    source = splits.osm_dir() / splits.REAL_TOWNS["monaco"]
+    if not source.is_file():
+        pytest.skip(f"real OSM extract {source.name} not present")
+    g = read_osm(splits.write_town("monaco", tmp_path)).graph()
+    sharp = hairpins(g, tour_area(g))
+    assert set(MONACO_HAIRPINS) <= {v for _, v, _ in sharp}
+    for u, v, w in sharp:  # each one is turned sharply and bent beyond the car's lock
+        assert abs(junction_turn(g, u, v, w)) > math.radians(135.0)
+        path = lane_path(g, [u, v, w])
+        assert np.abs(path.curvature).max() > VehicleParams().max_curvature
+    monkeypatch.setattr(osm, "_LEFT_OUT_SAID", set())
+    with caplog.at_level(logging.WARNING, logger="lidarnav.data.osm"):
+        tour = junction_tour(g, np.random.default_rng([0, 2]), tour_targets(g, "monaco"), town="monaco")
+    assert "junction tour of monaco" in caplog.text and str(MONACO_HAIRPINS[0]) in caplog.text
+    assert len(tour) > 20 and not set(zip(tour, tour[1:], tour[2:])) & set(sharp)
+
+
+def test_the_acute_junctions_of_procedural_towns_are_no_hairpins(tmp_path):
+    from lidarnav.data.osm import read_osm
+    from lidarnav.eval.scenarios import hairpins, tour_area
+    from lidarnav.sim.driver import junction_turn
+
+    g = read_osm(splits.write_town("track", tmp_path)).graph()
+    area = tour_area(g)
+    acute = [(u, v, w) for v in area for u in g.predecessors(v) for w in g.successors(v)
+             if len({u, v, w}) == 3 and abs(junction_turn(g, u, v, w)) > math.radians(135.0)]
+    assert acute and not hairpins(g, area)  # turned as sharply, but wide enough to take in one sweep

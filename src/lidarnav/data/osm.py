@@ -23,7 +23,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 log = logging.getLogger(__name__)
-_LEFT_OUT_SAID: set[tuple[str, tuple[int, ...]]] = set()  # the roads left out that were warned of
+_LEFT_OUT_SAID: set[tuple[str, str, tuple[int, ...]]] = set()  # the parts left out that were warned of (say_left_out)
 
 # WGS84 ellipsoid
 _A = 6378137.0
@@ -165,12 +165,18 @@ class RoadNetwork:
                     if r.oneway:
                         break
         for why, ids in left_out.items():
-            shown = ", ".join(map(str, ids[:12])) + (f" and {len(ids) - 12} more" if len(ids) > 12 else "")
-            said = (why, tuple(ids)) in _LEFT_OUT_SAID  # a network's graph is built by several readers
-            _LEFT_OUT_SAID.add((why, tuple(ids)))
-            log.log(logging.DEBUG if said else logging.WARNING, "left out of the routes: %d way(s) %s (%s)",
-                    len(ids), why, shown)
+            say_left_out("of the routes", f"way(s) {why}", ids)
         return g
+
+
+def say_left_out(of: str, what: str, ids: list) -> None:
+    """Log once (a warning; later the same: debug) that the parts `ids` of a map are left out `of`
+    something ("of the routes"), and why (`what`: "way(s) in a tunnel ..."): a network's graph is
+    built by several readers, a tour planned by several workers."""
+    said = (of, what, tuple(ids)) in _LEFT_OUT_SAID
+    _LEFT_OUT_SAID.add((of, what, tuple(ids)))
+    shown = ", ".join(map(str, ids[:12])) + (f" and {len(ids) - 12} more" if len(ids) > 12 else "")
+    log.log(logging.DEBUG if said else logging.WARNING, "left out %s: %d %s (%s)", of, len(ids), what, shown)
 
 
 def unroutable(tags: dict[str, str]) -> str | None:

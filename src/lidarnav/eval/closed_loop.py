@@ -192,6 +192,7 @@ class LoopConfig:
     max_offset: float = metrics.MAX_OFFSET
     max_heading: float = metrics.MAX_HEADING
     stop_on_intervention: bool = False
+    stop_when_stable: bool = False  # end once stable for metrics.STABLE_HOLD s: a recovery trial is decided
     vehicle: VehicleParams = VehicleParams()
     speed: DriverParams = DriverParams()  # speed profile only (cruise, lateral-acceleration limit)
     map: MapConfig = MapConfig()
@@ -271,7 +272,7 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                                              "curvature", "policy", "prediction", "variance", "fusion_age", "latency",
                                              "fault")}
     interventions: list[tuple[float, float, float, float]] = []
-    progress = start_s
+    progress, stable_since = start_s, None
     wall = time.perf_counter()
     while True:
         state = car.state
@@ -289,6 +290,8 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
             state = car.place(float(px), float(py), th, curvature=float(np.interp(progress, path.s, path.curvature)))
             controller.reset(moved)
             offset, heading_error = 0.0, 0.0
+        stable_since = (state.t if stable_since is None else stable_since) \
+            if metrics.is_stable(offset, heading_error) else None
         speed = speed_driver.act(state).speed
         pose = town.world.sensor_pose(state.x, state.y, state.yaw, params.wheelbase)
         scan = town.lidar.scan(pose, rng_lidar) if getattr(controller, "reads_lidar", True) else NO_RETURNS
@@ -311,6 +314,8 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                            ("fusion_age", info.fusion_age_m if info else math.nan),
                            ("latency", info.latency_s if info else latency), ("fault", fault or "")):
             rows[key].append(value)
+        if config.stop_when_stable and stable_since is not None and state.t - stable_since >= metrics.STABLE_HOLD - 1e-9:
+            break  # metrics.recovery_time sees the hold in the record
         car.step(kappa, speed)
     wall = time.perf_counter() - wall
     arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k != "fault"}

@@ -47,7 +47,7 @@ SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lida
 
 def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False, census: dict | None = None) -> dict:
     """One episode as JSON-ready data: what ran, its metrics, its outcome per suite, its trace.
-    `census`: a recovery scenario's candidate starts (Scenario.start_census); `shadow`: the policy
+    `census`: a recovery scenario's candidate starts (Scenario.planned); `shadow`: the policy
     rode beside the expert (closed_loop.Shadow)."""
     rec = {
         "suite": sc.suite, "scenario": sc.name, "town": sc.town, "seed": sc.seed,
@@ -172,12 +172,13 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
 
 
 class _Driver:
-    """Runs jobs in one process, loading each town and checkpoint once."""
+    """Runs jobs in one process, loading each town and checkpoint and planning each route once."""
 
     def __init__(self, folder: Path, lidar: LidarConfig) -> None:
         self.folder, self.lidar = folder, lidar
         self.towns: dict[str, Town] = {}
         self.policies: dict[str, tuple] = {}
+        self.plans: dict[tuple, tuple] = {}
 
     def controller(self, job: Job):
         if job.checkpoint is None:
@@ -199,9 +200,10 @@ class _Driver:
         if sc.town not in self.towns:
             self.towns[sc.town] = Town.load(sc.write_town(self.folder), self.lidar, seed=0)
         town = self.towns[sc.town]
-        graph = town.network.graph()
-        legs = sc.plan(graph)
-        census = sc.start_census(graph) if sc.suite == "recovery" else None
+        plan = (sc.town, sc.suite, sc.seed, sc.distance_m, sc.straight_start)  # what Scenario.planned reads
+        if plan not in self.plans:  # once per worker: a trial's rotations and controllers share it
+            self.plans[plan] = sc.planned(town.network.graph())
+        legs, census = self.plans[plan]
         return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
                                                sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow, census)
                 for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]

@@ -115,6 +115,12 @@ def curvature_smoothness(curvature: np.ndarray, valid: np.ndarray | None = None)
     return float(np.sqrt(np.mean(dk ** 2))) if dk.size else math.nan
 
 
+def is_stable(offset, heading_error, stable_offset: float = STABLE_OFFSET,
+              stable_heading: float = STABLE_HEADING):
+    """Whether the car is stable: |offset| <= stable_offset (m) and |heading error| <= stable_heading."""
+    return (np.abs(offset) <= stable_offset) & (np.abs(wrap_angle(heading_error)) <= stable_heading)
+
+
 def recovery_time(t: np.ndarray, offset: np.ndarray, heading_error: np.ndarray,
                   stable_offset: float = STABLE_OFFSET, stable_heading: float = STABLE_HEADING,
                   hold: float = STABLE_HOLD) -> float:
@@ -124,7 +130,7 @@ def recovery_time(t: np.ndarray, offset: np.ndarray, heading_error: np.ndarray,
     seen in full in the samples (a stable stretch cut off by the end of the record does not count).
     """
     t = np.asarray(t, dtype=float)
-    stable = (np.abs(offset) <= stable_offset) & (np.abs(wrap_angle(np.asarray(heading_error, float))) <= stable_heading)
+    stable = is_stable(np.asarray(offset, float), np.asarray(heading_error, float), stable_offset, stable_heading)
     start = None
     for ti, ok in zip(t, stable):
         if not ok:

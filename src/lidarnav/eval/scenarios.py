@@ -11,7 +11,8 @@ every seed on every town; without towns, the dev towns it always drove (`DEFAULT
                  by 10, 20 and 30 degrees, at 5 m/s; 12 s each. The heading rule would fire at
                  once (the start is beyond pi/10 by construction), so the safety driver steps in
                  only when the car leaves the road (2.5 m off the lane centre) or turns across it
-                 (pi/2); a trial succeeds when the car is stable within 10 s (metrics.recovery_success);
+                 (pi/2); a trial succeeds when the car is stable within 10 s (metrics.recovery_success),
+                 and ends once it has been stable for 2 s (its outcome is decided);
   intersections  a tour of the town's junctions (at most `TOUR_JUNCTIONS` of them, a fixed
                  subset where the town has more), turning left, right or going straight, greedily
                  towards the nearest junction not yet passed.
@@ -30,11 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
-from lidarnav.data.osm import street_count
+from lidarnav.data.osm import say_left_out, street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
-from lidarnav.sim.driver import DriverParams, LanePath, drivable_core, lane_path, random_route, road_edge
+from lidarnav.sim.driver import (DriverParams, LanePath, drivable_core, junction_turn, lane_path, random_route,
+                                 road_edge)
 from lidarnav.sim.faults import FaultConfig
+from lidarnav.sim.vehicle import VehicleParams
 from lidarnav.sim import splits
 
 SUITES = ("lane", "recovery", "intersections")
@@ -43,14 +46,15 @@ DEFAULT_TOWNS = {"lane": ("dev-0", "dev-1", "dev-2"), "recovery": ("dev-0", "dev
 LEG_NODES = 6
 TOUR_JUNCTIONS = 20  # a tour's targets: a fixed subset of a town's junctions where it has more
 TOUR_MAX_M = 3000.0  # and its length, at most (about)
+TOUR_MAX_TURN = math.radians(135.0)  # a sharper junction move (a hairpin) is left out of tours
 RECOVERY_AHEAD_M = 60.0  # the straight stretch a recovery start needs ahead of it
 RECOVERY_BEHIND_M = 15.0  # and clear of junctions behind it
 RECOVERY_MAX_CURVATURE = 0.02  # 1/m, the stretch's peak: a radius of 50 m
 RECOVERY_MIN_WIDTH = 5.0  # m, the road's: a car 2.5 m off its lane centre is still on a road this wide
 RECOVERY_CANDIDATES = 16  # random routes whose straightest start is a candidate
 RECOVERY_ANGLES_DEG = (10.0, 20.0, 30.0)
-RECOVERY_CONFIG = LoopConfig(faults=None, max_offset=2.5, max_heading=math.pi / 2,
-                             stop_on_intervention=True, speed=DriverParams(cruise_speed=5.0))
+RECOVERY_CONFIG = LoopConfig(faults=None, max_offset=2.5, max_heading=math.pi / 2, stop_on_intervention=True,
+                             stop_when_stable=True, speed=DriverParams(cruise_speed=5.0))
 
 
 @dataclass(frozen=True)
@@ -72,8 +76,13 @@ class Scenario:
         return splits.write_town(self.town, folder)
 
     def plan(self, graph) -> list[tuple[LanePath, float]]:
-        """The legs to drive: lane paths and the arc length to start each at. ValueError, naming
-        the town and the suite, where the town cannot hold the suite.
+        """The legs to drive: lane paths and the arc length to start each at (`planned`)."""
+        return self.planned(graph)[0]
+
+    def planned(self, graph) -> tuple[list[tuple[LanePath, float]], dict | None]:
+        """The legs to drive, and for a recovery scenario the census of its candidate starts
+        (`recovery_start`; None for other suites). ValueError, naming the town and the suite,
+        where the town cannot hold the suite.
 
         The junction tour is driven in legs of `LEG_NODES` roads, overlapping by one road so that
         every junction is inside some leg (lane_path places junctions by the summed road lengths,
@@ -82,24 +91,18 @@ class Scenario:
         rng = np.random.default_rng([self.seed, SUITES.index(self.suite)])
         try:
             if self.suite == "intersections":
-                tour = junction_tour(graph, rng, tour_targets(graph, self.town))
+                tour = junction_tour(graph, rng, tour_targets(graph, self.town), town=self.town)
                 starts = range(0, max(len(tour) - 2, 1), LEG_NODES - 1)
-                return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts]
+                return [(lane_path(graph, tour[i:i + LEG_NODES + 1]), 0.0) for i in starts], None
             length = self.distance_m if self.distance_m is not None else 200.0
             if self.suite == "lane":  # run_episode stops max_lookahead (12 m) short of the path's end
-                return [(lane_stable_path(graph, rng, length + 20.0), 0.0)]
+                return [(lane_stable_path(graph, rng, length + 20.0), 0.0)], None
             if not self.straight_start:
-                return [(lane_path(graph, random_route(graph, rng, length + 100.0)), 0.0)]
-            path, start, _ = recovery_start(graph, rng, length + 100.0)
-            return [(path, start)]
+                return [(lane_path(graph, random_route(graph, rng, length + 100.0)), 0.0)], None
+            path, start, census = recovery_start(graph, rng, length + 100.0)
+            return [(path, start)], census
         except ValueError as e:
             raise ValueError(f"town {self.town} cannot hold the {self.suite} suite: {e}") from None
-
-    def start_census(self, graph) -> dict:
-        """A recovery scenario's candidate starts: how many its town offered, why each rejected
-        one was (`recovery_start`)."""
-        rng = np.random.default_rng([self.seed, SUITES.index(self.suite)])
-        return recovery_start(graph, rng, (self.distance_m or 200.0) + 100.0)[2]
 
 
 def lane_stable_path(graph, rng: np.random.Generator, length_m: float, tries: int = 64) -> LanePath:
@@ -214,11 +217,32 @@ def tour_targets(graph, town: str) -> set[int]:
     return {junctions[i] for i in fixed.choice(len(junctions), TOUR_JUNCTIONS, replace=False)}
 
 
+def hairpins(graph, area: set[int], max_turn: float = TOUR_MAX_TURN,
+             max_curvature: float = VehicleParams.max_curvature) -> list[tuple[int, int, int]]:
+    """The junction moves (u, v, w) within `area` that turn by more than `max_turn` rad and whose
+    lane path, within metrics.JUNCTION_REACH of the junction, bends more tightly than the car can
+    steer (`max_curvature`, 1/m): hairpins a car takes only by reversing, as on Monaco's hill
+    streets. A procedural town's acute junctions are wide enough to take in one sweep."""
+    out = []
+    for v in area:
+        for u in graph.predecessors(v):
+            for w in graph.successors(v):
+                if not (u in area and w in area and len({u, v, w}) == 3 and abs(junction_turn(graph, u, v, w)) > max_turn):
+                    continue
+                path = lane_path(graph, [u, v, w])
+                at = next((j.s for j in path.junctions if j.node == v), path.length / 2)
+                near = np.abs(path.s - at) <= metrics.JUNCTION_REACH
+                if np.abs(path.curvature[near]).max() > max_curvature:
+                    out.append((u, v, w))
+    return sorted(out)
+
+
 def junction_tour(graph, rng: np.random.Generator, targets: set[int] | None = None,
-                  max_m: float = TOUR_MAX_M) -> list[int]:
+                  max_m: float = TOUR_MAX_M, max_turn: float = TOUR_MAX_TURN, town: str = "") -> list[int]:
     """A walk over the tour area (`tour_area`) that passes every junction of `targets` (default:
-    every junction there, a node of >= 3 streets) that it can reach, never turning back, in at most
-    about `max_m` metres.
+    every junction there, a node of >= 3 streets) that it can reach, never turning back nor by
+    more than `max_turn` rad at a junction (`hairpins`, left out with the reason logged for
+    `town`), in at most about `max_m` metres.
 
     At each node it takes the next road towards the nearest target not yet passed, by the roads'
     directions (ties drawn from rng); a target no next road can reach (without turning back) is
@@ -229,12 +253,18 @@ def junction_tour(graph, rng: np.random.Generator, targets: set[int] | None = No
     core, area = drivable_core(graph), tour_area(graph)
     junctions = {n for n in area if core.degree(n) >= 3}
     targets = junctions if targets is None else set(targets) & area
+    sharp = set(hairpins(graph, area, max_turn))
+    if sharp:
+        say_left_out(f"of the junction tour{f' of {town}' if town else ''}",
+                     f"junction move(s) turning by more than {math.degrees(max_turn):.0f} deg, bent more tightly "
+                     "than the car can steer (hairpins), at node(s)", sorted({v for _, v, _ in sharp}))
     dist = dict(nx.all_pairs_shortest_path_length(nx.DiGraph(graph.subgraph(area))))
     node = min(targets or area)
     route, prev, todo, metres = [node], None, targets - {node}, 0.0
     # junction passages are interior route nodes: keep going one road past the last junction
     while metres < max_m:
-        options = sorted(v for v in graph.successors(node) if v in area and v not in (prev, node))
+        options = sorted(v for v in graph.successors(node)
+                         if v in area and v not in (prev, node) and (prev, node, v) not in sharp)
         todo = {j for j in todo if any(j in dist[v] for v in options)}
         if not options or (not todo and route[-1] not in junctions):
             break
