@@ -8,7 +8,7 @@ TORCH_SPEC ?= torch==2.13.0
 EXTRAS ?= dev
 STAMP := $(VENV)/.installed-$(EXTRAS)
 
-.PHONY: demo test bench venv sysdeps clean
+.PHONY: demo test bench docs venv sysdeps clean
 
 venv: $(STAMP)
 
@@ -39,6 +39,10 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/sparse.py --json bench-results/sparse.json
+
+# docs/cli.md from the argparse parsers (tests/test_cli_docs.py fails when it is stale).
+docs: $(STAMP)
+	$(PY) scripts/cli_docs.py
 
 clean:
 	rm -rf $(VENV) bench-results

@@ -9,10 +9,13 @@ KITTI scan (voxelization and kernel maps included). The headline figure is the m
 pairs of consecutive passes of their time ratio, which a load change disturbs least.
 `--ref torch-ops` compares the current engine with itself run on torch ops alone (the CUDA path,
 without the native CPU code); `--maps` times the index work alone (voxels and every level's
-kernel maps, compared by their row lists).
+kernel maps, compared by their row lists). `--steps` times each step of the backend interface
+(sparse.backend: voxelize, keys, coarsening, submanifold map, transposed table, conv forward and
+backward) on the native backend against the torch-op one, on the same inputs from the scan.
 
     python benchmarks/engine_ab.py --ref HEAD~3 --threads 1 --voxel-size 0.4 --json bench-results/engine_ab.json
     python benchmarks/engine_ab.py --ref torch-ops
+    python benchmarks/engine_ab.py --steps --json bench-results/engine_steps.json
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -33,7 +37,7 @@ import torch
 from lidarnav import sparse
 from lidarnav.data.drive import read_scan
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, filter_points
-from lidarnav.eval.efficiency import HEADLINE_SCAN
+from lidarnav.eval.bench import HEADLINE_SCAN
 from lidarnav.files import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,25 +104,102 @@ def flat(out: torch.Tensor | list[torch.Tensor]) -> torch.Tensor:
     return torch.cat([t.reshape(-1).long() for t in out]) if isinstance(out, list) else out
 
 
+def backend_steps(points: torch.Tensor, voxel_size: float) -> dict[str, Callable]:
+    """Each step of the backend interface on inputs from one scan, as a function of the backend:
+    level 0's sites, its packer and keys, its 3x3x3 map (built afresh each time, with what its
+    conv needs: the native row lists, the torch-op plan and scatter) and that map's gather table,
+    and a 16-channel conv over it. Returns what to compare the backends by (see same)."""
+    coords, feats, _ = sparse.voxelize(points, voxel_size)
+    x = sparse.sparse_collate([coords], [feats])
+    grid = x.coords
+    packer = sparse.TORCH_OPS.packer(grid)
+    kmap = x.maps.submanifold(1, 3, 1)
+    table = kmap.table()
+    g = torch.Generator().manual_seed(0)
+    f, w, grad = (torch.randn(len(x), 16, generator=g), torch.randn(27, 16, 16, generator=g),
+                  torch.randn(len(x), 16, generator=g))
+
+    def submanifold(b):
+        maps = sparse.MapCache()
+        maps.set_coords(1, grid)
+        m = b.submanifold(maps, 1, 3, 1)
+        if b is sparse.NATIVE:
+            m.row_lists()
+        else:
+            m.plan().scatter(False, torch.float32)
+        return m.table()
+
+    return {
+        "voxelize": lambda b: b.voxelize(points, voxel_size),
+        "packer_and_keys": lambda b: b.pack_keys(grid, b.packer(grid))[0],
+        "coarsen": lambda b: b.coarsen(grid, packer, 2)[1:5],
+        "submanifold_map": submanifold,
+        "transpose_table": lambda b: b.transpose_table(table, kmap.n_in),
+        "conv_forward": lambda b: b.conv_forward(f, w, kmap),
+        "conv_backward": lambda b: b.conv_backward(f, w, kmap, grad, True, True),
+    }
+
+
+def same(a, b) -> tuple[bool, float]:
+    """Whether two step outputs (tensors, or tuples of them) are equal, and their largest difference."""
+    a, b = (a,) if isinstance(a, torch.Tensor) else a, (b,) if isinstance(b, torch.Tensor) else b
+    equal = all(torch.equal(u, v) for u, v in zip(a, b))
+    diff = max(float((u.double() - v.double()).abs().max()) if u.numel() else 0.0 for u, v in zip(a, b))
+    return equal, diff
+
+
+def time_steps(points: torch.Tensor, voxel_size: float, passes: int) -> dict:
+    """backend_steps on the native and the torch-op backend, in alternating order (neither always
+    goes first): medians, and the median of the paired ratios native / torch ops."""
+    report = {}
+    backends = {"native": sparse.NATIVE, "torch_ops": sparse.TORCH_OPS}
+    for name, step in backend_steps(points, voxel_size).items():
+        equal, diff = same(*(step(b) for b in backends.values()))
+        times: dict[str, list[float]] = {"native": [], "torch_ops": []}
+        for i in range(passes):
+            for which in ("native", "torch_ops") if i % 2 else ("torch_ops", "native"):
+                start = time.perf_counter()
+                step(backends[which])
+                times[which].append((time.perf_counter() - start) * 1e3)
+        ratios = np.array(times["native"]) / np.array(times["torch_ops"])
+        report[name] = {**{k: {"median_ms": statistics.median(t), "min_ms": min(t)} for k, t in times.items()},
+                        "paired_ratio_median": float(np.median(ratios)), "same_output": equal, "max_abs_diff": diff}
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ref", required=True,
-                        help="git revision of the engine to compare with, or torch-ops (this engine on torch ops alone)")
+    parser.add_argument("--ref", help="git revision of the engine to compare with, or torch-ops (this engine on torch "
+                                      "ops alone); not with --steps")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--voxel-size", type=float, default=VOXEL_SIZE)
     parser.add_argument("--train", action="store_true", help="time forward + backward instead of the forward")
     parser.add_argument("--maps", action="store_true",
                         help="time the forward's index work alone (voxels and kernel maps, no convolutions)")
+    parser.add_argument("--steps", action="store_true",
+                        help="time each backend step, native against torch ops, instead of whole passes")
     parser.add_argument("--passes", type=int, default=40, help="passes of each engine (default %(default)s)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     if args.train and args.maps:
         parser.error("--maps times the index work of a forward; it has no backward")
+    if args.steps == (args.ref is not None):
+        parser.error("give either --ref REV (whole passes) or --steps (the backend's steps)")
     if not HEADLINE_SCAN.exists():
         print(f"skipped: the KITTI scan is not at {HEADLINE_SCAN.relative_to(HEADLINE_SCAN.parents[3])}")
         return 0
     torch.set_num_threads(args.threads)
     points = filter_points(read_scan(HEADLINE_SCAN), MIN_RANGE)
+    if args.steps:
+        report = {"benchmark": "engine_steps", "threads": args.threads, "voxel_size_m": args.voxel_size,
+                  "passes": args.passes, "steps": time_steps(points, args.voxel_size, args.passes)}
+        for name, r in report["steps"].items():
+            print(f"{name:<16} native {r['native']['median_ms']:8.2f} ms   torch ops {r['torch_ops']['median_ms']:8.2f} ms"
+                  f"   native / torch ops {r['paired_ratio_median']:.3f}   same: {r['same_output']}"
+                  f" (largest difference {r['max_abs_diff']:.2e})")
+        if args.json:
+            write_json(args.json, report)
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         engines = {"ref": sparse if args.ref == "torch-ops" else engine_at(args.ref, Path(tmp)), "current": sparse}
         modes = {"ref": sparse.native.torch_ops_only if args.ref == "torch-ops" else contextlib.nullcontext,

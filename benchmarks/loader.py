@@ -54,7 +54,8 @@ def main() -> int:
     import torch
 
     from lidarnav.data.augment import AugmentConfig
-    from lidarnav.data.dataset import SampleCache, collate, prepare
+    from lidarnav.data.cache import SampleCache, collate
+    from lidarnav.data.prepare import prepare
 
     with tempfile.TemporaryDirectory() as tmp:
         cache = args.cache

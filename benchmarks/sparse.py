@@ -58,8 +58,8 @@ def to_input(points: torch.Tensor) -> sparse.SparseTensor:
 
 def ready(kmap: sparse.KernelMap) -> sparse.KernelMap:
     """A kernel map with what a forward conv would otherwise build on first use: the native row
-    lists on CPU, else the execution plan and forward scatter matrix (torch ops)."""
-    if sparse.native.available(torch.zeros(0)):
+    lists of a map the native backend built, else the execution plan and forward scatter matrix."""
+    if kmap.backend is sparse.NATIVE:
         kmap.row_lists()
         return kmap
     plan = kmap.plan()
@@ -122,7 +122,7 @@ def per_layer(net: FastLiDARNetBackbone, points: torch.Tensor, repeats: int) -> 
         for name, module in modules:
             inp = y
             t = timed(lambda: module(inp), repeats)
-            with sparse.count_macs() as layers:
+            with sparse.record_convs() as layers:
                 y = module(inp)
             convs.append({"layer": name, "sites_in": len(inp), "sites_out": len(y),
                           "macs": sum(l["macs"] for l in layers), "ms": t["median_ms"]})
@@ -159,7 +159,7 @@ def engine_figures(points: torch.Tensor, repeats: int) -> dict:
     net = FastLiDARNetBackbone(in_channels=4)
     net.eval()
     x = to_input(points)
-    with torch.no_grad(), sparse.count_macs() as layers:
+    with torch.no_grad(), sparse.record_convs() as layers:
         net(x)
     figures = {
         "points": len(points),
@@ -241,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpu_threads": torch.get_num_threads(), "cores": os.cpu_count(),
                     "torch": torch.__version__, "python": platform.python_version()},
         "voxel_size_m": VOXEL_SIZE, "min_range_m": MIN_RANGE,
-        "native": sparse.native.available(torch.zeros(0)),
+        "native": sparse.backend_for(torch.zeros(0)) is sparse.NATIVE,
         "dense_scan": engine_figures(dense, args.repeats),
     }
     if report["native"]:  # the torch-op path (CUDA's, and the CPU fallback) as a peer in the same run

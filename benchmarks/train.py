@@ -10,7 +10,7 @@ data loading is not included (benchmarks/loader.py measures it).
     python benchmarks/train.py --voxel-sizes 0.4 --batch-size 16 --steps 10 --threads 2
 
 With --memory it measures instead how far the heap of a CPU training run grows, with and without
-handing freed blocks back to the system every `TRIM_EVERY` steps (trainer.release_freed_memory).
+handing freed blocks back to the system every `TRIM_EVERY` steps (train.memory.release_freed_memory).
 Each arm runs in a fresh process: training steps of the navigation hybrid policy at 0.4 m on
 batches of the scans drawn at random, each augmented as training augments a sample, so that
 every batch has other sizes, as in a real run. It reports the anonymous resident
@@ -94,7 +94,7 @@ def memory_arm(trim: bool, steps: int, batch_size: int) -> dict:
 
     from lidarnav.data.augment import Augmenter
     from lidarnav.data.points import prepare_points
-    from lidarnav.train.trainer import TRIM_EVERY, release_freed_memory
+    from lidarnav.train.memory import TRIM_EVERY, release_freed_memory
 
     rng = np.random.default_rng(0)
     samples = [dict(zip(("coords", "feats"), prepare_points(s, 0.4)), y=torch.zeros(10), maneuver=torch.tensor(0))

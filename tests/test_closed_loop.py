@@ -8,7 +8,7 @@ from torch import nn
 
 pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
 
-from lidarnav.data.dataset import PrepareConfig  # noqa: E402
+from lidarnav.data.prepare import PrepareConfig  # noqa: E402
 from lidarnav.data.localise import localiser_for  # noqa: E402
 from lidarnav.data.osm import street_count  # noqa: E402
 from lidarnav.data.labels import LabelConfig  # noqa: E402
@@ -21,9 +21,10 @@ from lidarnav.eval.report import write_report  # noqa: E402
 from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start  # noqa: E402
 from lidarnav.files import json_safe  # noqa: E402
 from lidarnav.models import nig_from_raw  # noqa: E402
-from lidarnav.sim.driver import LanePath, lane_path, random_route  # noqa: E402
 from lidarnav.sim.faults import FaultConfig  # noqa: E402
+from lidarnav.sim.lanepath import LanePath, lane_path  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
+from lidarnav.sim.route import random_route  # noqa: E402
 from lidarnav.sim.town import TownSpec, write_town  # noqa: E402
 from lidarnav.sim.vehicle import Vehicle, VehicleState  # noqa: E402
 from lidarnav.sparse import global_avg_pool  # noqa: E402

@@ -13,11 +13,12 @@ import pytest
 import torch
 
 from lidarnav.data.augment import AugmentConfig
-from lidarnav.data import dataset
-from lidarnav.data.dataset import PrepareConfig, SampleCache, collate, prepare
+from lidarnav.data import prepare as preparing
+from lidarnav.data.cache import SampleCache, collate
 from lidarnav.data.drive import Drive, DriveWriter
 from lidarnav.data.labels import LabelConfig, lookahead_labels
 from lidarnav.data.points import prepare_points
+from lidarnav.data.prepare import PrepareConfig, prepare
 from lidarnav.data.routemap import MapConfig
 from lidarnav.sparse import SparseTensor
 
@@ -98,7 +99,7 @@ def test_resume_keeps_whole_shards_and_checks_settings(cache, tmp_path, monkeypa
     (copy / "shards" / ".drive_a-00001.tmp").mkdir()
     # the localised track is kept: a rerun does not localise (read every scan) again
     assert np.load(copy / "tracks" / "drive_a.npy").shape == (N, 2)
-    monkeypatch.setattr(dataset, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
+    monkeypatch.setattr(preparing, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
     again = prepare([drive_path], copy, CONFIG)
     assert again["shards_written"] == 1 and again["shards_kept"] == len(shards) - 1
     assert again["samples"] == summary["samples"] and len(SampleCache(copy)) == summary["samples"]
@@ -127,7 +128,7 @@ def test_maps_drawn_again_from_a_cache_equal_a_cache_prepared_from_the_scans(cac
     direct = prepare([drive_path], tmp_path / "direct", config)
     scanless = tmp_path / "drive_a"
     shutil.copytree(drive_path, scanless, ignore=shutil.ignore_patterns("velodyne_points"))
-    monkeypatch.setattr(dataset, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
+    monkeypatch.setattr(preparing, "localise_drive", lambda *a, **k: pytest.fail("localised again"))
     args = ["prepare", str(scanless), "--out", str(tmp_path / "redrawn"), "--maps-from", str(root),
             "--shard-size", "8", "--k", "10", "--spacing", "1.0",
             "--map-size", "32", "--map-extent", "40", "--map-route-width", "1.25", "--map-route-fade", "20",

@@ -10,7 +10,7 @@ import torch.multiprocessing as mp
 from torch import nn
 
 from lidarnav import sparse
-from lidarnav.data.dataset import collate
+from lidarnav.data.cache import collate
 from lidarnav.models.policy import Policy, PolicyConfig
 from lidarnav.train.config import TrainConfig
 from lidarnav.train.distributed import (

@@ -5,8 +5,9 @@ import pytest
 import scipy.special
 
 from lidarnav.data.osm import LocalProjection, Road, RoadNetwork
-from lidarnav.sim.driver import (DriverParams, ExpertDriver, _spiral_bridge, _unit_spiral_turn, junction_turn, lane_path,
-                                  random_route)
+from lidarnav.sim.expert import DriverParams, ExpertDriver
+from lidarnav.sim.lanepath import _spiral_bridge, _unit_spiral_turn, lane_path
+from lidarnav.sim.route import junction_turn, random_route
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 
 WIDTH = 7.0

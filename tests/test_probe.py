@@ -7,8 +7,8 @@ from torch import nn
 
 pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
 
-from lidarnav.data.dataset import PrepareConfig  # noqa: E402
 from lidarnav.data.labels import LabelConfig  # noqa: E402
+from lidarnav.data.prepare import PrepareConfig  # noqa: E402
 from lidarnav.deploy import Runtime  # noqa: E402
 from lidarnav.eval.probe import probe  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig, LidarSensor  # noqa: E402

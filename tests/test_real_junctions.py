@@ -10,7 +10,8 @@ from lidarnav.data import osm
 from lidarnav.data.osm import LocalProjection, Road, RoadNetwork
 from lidarnav.eval import metrics
 from lidarnav.sim import splits
-from lidarnav.sim.driver import EASE_CURVATURE, EASE_WINDOW_M, DriverParams, ExpertDriver, _ease, lane_path
+from lidarnav.sim.expert import DriverParams, ExpertDriver
+from lidarnav.sim.lanepath import EASE_CURVATURE, EASE_WINDOW_M, _ease, lane_path
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
 
 # West-Oakland's worst junctions before the lane paths were mended: right turns where the heading
@@ -120,7 +121,7 @@ MONACO_HAIRPINS = (25238712, 252420413)
 def test_monacos_hairpins_are_left_out_of_its_tour_and_said_so(tmp_path, caplog, monkeypatch):
     from lidarnav.data.osm import read_osm
     from lidarnav.eval.scenarios import hairpins, junction_tour, tour_area, tour_targets
-    from lidarnav.sim.driver import junction_turn
+    from lidarnav.sim.route import junction_turn
 
     source = splits.osm_dir() / splits.REAL_TOWNS["monaco"]
     if not source.is_file():
@@ -142,7 +143,7 @@ def test_monacos_hairpins_are_left_out_of_its_tour_and_said_so(tmp_path, caplog,
 def test_the_acute_junctions_of_procedural_towns_are_no_hairpins(tmp_path):
     from lidarnav.data.osm import read_osm
     from lidarnav.eval.scenarios import hairpins, tour_area
-    from lidarnav.sim.driver import junction_turn
+    from lidarnav.sim.route import junction_turn
 
     g = read_osm(splits.write_town("track", tmp_path)).graph()
     area = tour_area(g)

@@ -7,13 +7,14 @@ import torch
 from torch import nn
 
 from lidarnav.cli import main as lidarnav_main
-from lidarnav.data.dataset import PrepareConfig
 from lidarnav.data.labels import LabelConfig
 from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
+from lidarnav.data.prepare import PrepareConfig
 from lidarnav.data.routemap import MapConfig, RouteMapper
 from lidarnav.deploy import GpsFix, Odometry, Runtime
 from lidarnav.models import Policy, PolicyConfig, nig_from_raw
-from lidarnav.models.checkpoint import average_checkpoints, policy_record, read_checkpoint, save_checkpoint
+from lidarnav.models.average import average_checkpoints
+from lidarnav.models.checkpoint import policy_record, read_checkpoint, save_checkpoint
 from lidarnav.sparse import global_avg_pool
 
 K = 4

@@ -8,7 +8,7 @@ pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not
 from lidarnav.data.drive import OXTS_FIELDS, Drive  # noqa: E402
 from lidarnav.data.labels import LabelConfig, lookahead_labels  # noqa: E402
 from lidarnav.data.osm import read_osm  # noqa: E402
-from lidarnav.sim.driver import DriverParams  # noqa: E402
+from lidarnav.sim.expert import DriverParams  # noqa: E402
 from lidarnav.sim.lidar import LidarConfig  # noqa: E402
 from lidarnav.sim.simulate import simulate_drive  # noqa: E402
 from lidarnav.sim.town import TownSpec, write_town  # noqa: E402

@@ -1,7 +1,7 @@
 """The sparse engine against dense torch.nn.functional.conv3d / conv_transpose3d references.
 
-Every test runs twice: with the native CPU index work and forward (lidarnav.sparse.native) and
-with torch ops alone, the path CUDA takes."""
+Every test runs twice: on the native backend (the CPU library, lidarnav.sparse.native) and on
+torch ops alone (native.torch_ops_only), the backend CUDA takes."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from lidarnav.sparse import (
-    BatchNorm, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, conv_bn, count_macs, kernel_offsets, native,
-    sparse_conv,
+    NATIVE, BatchNorm, SparseConv3d, SparseInverseConv3d, SparseTensor, SubMConv3d, backend_for, conv_bn, kernel_offsets,
+    TORCH_OPS, native, record_convs, sparse_conv,
 )
 
 
@@ -22,9 +22,10 @@ from lidarnav.sparse import (
 def engine(request):
     if request.param == "torch-ops":
         with native.torch_ops_only():
+            assert backend_for(torch.zeros(0)) is TORCH_OPS
             yield request.param
     else:
-        if not native.available(torch.zeros(0)):
+        if backend_for(torch.zeros(0)) is not NATIVE:
             pytest.skip("native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
         yield request.param
 
@@ -175,7 +176,7 @@ def test_empty_tensor_passes_every_conv():
 def test_mac_count_is_pairs_times_channels():
     gen = torch.Generator().manual_seed(5)
     x = random_tensor(gen, 1, 8, 0.3, 4)
-    with count_macs() as layers:
+    with record_convs() as layers:
         SubMConv3d(4, 6)(x)
     # independent pair count: for every site and offset, is the neighbour a site?
     sites = {tuple(c) for c in x.coords.tolist()}
@@ -277,7 +278,7 @@ def test_offset_by_offset_scatter_equals_sparse_matmul(monkeypatch):
         return [y.feats.detach(), feats.grad] + grads
 
     reference = run()
-    monkeypatch.setattr("lidarnav.sparse.conv._per_offset", lambda device: True)
+    monkeypatch.setattr("lidarnav.sparse.gemm._per_offset", lambda device: True)
     for a, b in zip(run(), reference):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 

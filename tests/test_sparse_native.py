@@ -1,4 +1,5 @@
-"""The native CPU path of the engine (lidarnav.sparse.native) against its torch-op twins and torch.
+"""The native backend of the engine (lidarnav.sparse.native, backend.Native) against its torch-op
+twins (backend.TorchOps) and torch.
 
 Each primitive is checked on inputs large enough that its OpenMP loops split the work between
 threads (results must not depend on the split), and at the edges (no sites, one site)."""
@@ -12,12 +13,11 @@ import sys
 import pytest
 import torch
 
-from lidarnav.sparse import SparseTensor, kernel_offsets, native, voxelize
-from lidarnav.sparse.conv import _conv_backward, _conv_forward
-from lidarnav.sparse.coords import CoordPacker, coarse_keys
-from lidarnav.sparse.kmap import child_table, neighbour_table, search_half, search_rows, transpose_table
+from lidarnav.sparse import NATIVE, TORCH_OPS, SparseTensor, backend_for, kernel_offsets, native, voxelize
+from lidarnav.sparse.coords import CoordPacker
+from lidarnav.sparse.kmap import child_table, neighbour_table, search_half, search_rows
 
-pytestmark = pytest.mark.skipif(not native.available(torch.zeros(0)),
+pytestmark = pytest.mark.skipif(backend_for(torch.zeros(0)) is not NATIVE,
                                 reason="native path unavailable (LIDARNAV_NATIVE=0, or no C++ compiler)")
 
 
@@ -60,6 +60,25 @@ def test_bin_order_is_a_stable_sort():
         native.bin_order(torch.tensor([0, 3]), 3)
 
 
+def test_the_backend_is_picked_from_the_tensor_and_the_switch():
+    assert backend_for(torch.zeros(0)) is NATIVE
+    assert backend_for(torch.zeros(0, device="meta")) is TORCH_OPS  # a device other than the CPU, as CUDA
+    with native.torch_ops_only():
+        assert backend_for(torch.zeros(0)) is TORCH_OPS
+    assert backend_for(torch.zeros(0)) is NATIVE
+
+
+def test_the_native_backend_hands_other_dtypes_to_the_torch_ops():
+    keys = torch.randint(0, 200, (5000,), generator=torch.Generator().manual_seed(2), dtype=torch.int16)
+    assert all(torch.equal(a, b) for a, b in zip(NATIVE.unique_inverse(keys), torch.unique(keys, sorted=True,
+                                                                                          return_inverse=True)))
+    assert all(torch.equal(a, b) for a, b in zip(NATIVE.bin_order(keys, 200), TORCH_OPS.bin_order(keys, 200)))
+    c = sites(3000, 3)
+    assert NATIVE.packer(c.long()).bounds == NATIVE.packer(c).bounds == TORCH_OPS.packer(c).bounds
+    points = torch.randn(4000, 4, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 10
+    assert all(torch.equal(a, b) for a, b in zip(NATIVE.voxelize(points, 0.5), TORCH_OPS.voxelize(points, 0.5)))
+
+
 @pytest.mark.parametrize("kernel,dilation", [(3, 1), (3, 2), (5, 1)])
 def test_neighbour_rows_are_the_searched_table(kernel, dilation):
     c = sites(30000, kernel + dilation)
@@ -88,9 +107,7 @@ def test_row_lists_and_transposes_of_a_strided_map():
         ptr, pairs = kmap.row_lists()
         assert torch.equal(native.rows_table((ptr, pairs), kernel**3, kmap.n_in), table)
         # the transposed table by native and by torch ops
-        with native.torch_ops_only():
-            slow = transpose_table(table, kmap.n_in)
-        assert torch.equal(transpose_table(table, kmap.n_in), slow)
+        assert torch.equal(NATIVE.transpose_table(table, kmap.n_in), TORCH_OPS.transpose_table(table, kmap.n_in))
         # offset lists: the pairs of in_idx / out_idx, offset by offset, in output order
         optr, cols = kmap.offset_lists()
         for i in range(kernel**3):
@@ -112,7 +129,7 @@ def test_coarse_grid_beside_the_search_is_the_one_built_alone():
         got_coords, got = beside.downsample(1, 2, 2)
         assert torch.equal(got_coords, coords)
         assert all(torch.equal(a, b) for a, b in zip(got.row_lists(), kmap.row_lists()))
-        assert torch.equal(beside._keys(2)[1], alone._keys(2)[1])
+        assert torch.equal(beside.keys(2)[1], alone.keys(2)[1])
 
 
 def test_mirrored_lists_are_the_transpose():
@@ -120,18 +137,18 @@ def test_mirrored_lists_are_the_transpose():
     kmap = SparseTensor(torch.zeros(len(c), 1), c).maps.submanifold(1, 3, 1)
     table = kmap.table()
     ptr, pairs = kmap.transposed().row_lists()
-    assert torch.equal(native.rows_table((ptr, pairs), 27, kmap.n_in), transpose_table(table, kmap.n_in))
+    assert torch.equal(native.rows_table((ptr, pairs), 27, kmap.n_in), TORCH_OPS.transpose_table(table, kmap.n_in))
 
 
 def test_packed_keys_equal_the_torch_path_and_say_whether_they_ascend():
     c = sites(30000, 6)  # sorted and unique
     for grid, ascending in ((c, True), (c.flip(0), False), (torch.cat([c, c[-1:]]), False), (c[:1], True)):
-        packer = CoordPacker.of(grid)
-        with native.torch_ops_only():
-            assert CoordPacker.of(grid).bounds == packer.bounds
+        packer = NATIVE.packer(grid)
+        assert TORCH_OPS.packer(grid).bounds == packer.bounds
         for dtype in (torch.int32, torch.int64):
             keys, up = native.pack_keys(grid, packer.lo, packer.place, dtype)
             assert up == ascending and torch.equal(keys, packer.pack(grid).to(dtype))
+        assert TORCH_OPS.pack_keys(grid, packer)[1] == ascending
 
 
 def test_a_kernels_deltas_are_its_offsets_deltas():
@@ -163,9 +180,8 @@ def test_voxelize_and_coarse_grids_equal_the_torch_path_bit_for_bit():
     for grid in (c, c[torch.randperm(len(c), generator=g)], sites(30000, 5, extent=8)):
         packer = CoordPacker.of(grid)
         for factor in (2, 3, 4):
-            got = coarse_keys(grid, packer, factor)
-            with native.torch_ops_only():
-                want = coarse_keys(grid, packer, factor)
+            got = NATIVE.coarsen(grid, packer, factor)
+            want = TORCH_OPS.coarsen(grid, packer, factor)
             assert all(torch.equal(a, b) for a, b in zip(got[1:5], want[1:5]))
             # the kernel = stride conv's row lists: those of its gather table (kmap.child_table)
             _, keys, _, inverse, codes, lists = got
@@ -184,9 +200,8 @@ def test_convs_and_gradients_equal_the_torch_path():
         x = torch.randn(kmap.n_in, cin, generator=g)
         w = torch.randn(27, cin, cout, generator=g)
         grad = torch.randn(kmap.n_out, cout, generator=g)
-        got = [_conv_forward(x, w, kmap), *_conv_backward(x, w, kmap, grad, True, True)]
-        with native.torch_ops_only():
-            want = [_conv_forward(x, w, kmap), *_conv_backward(x, w, kmap, grad, True, True)]
+        got = [NATIVE.conv_forward(x, w, kmap), *NATIVE.conv_backward(x, w, kmap, grad, True, True)]
+        want = [TORCH_OPS.conv_forward(x, w, kmap), *TORCH_OPS.conv_backward(x, w, kmap, grad, True, True)]
         for a, b in zip(got, want):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-3)
 
@@ -200,7 +215,7 @@ def test_falls_back_to_torch_ops_without_a_compiler(tmp_path):
     code = ("import torch, warnings; from lidarnav import sparse\n"
             "with warnings.catch_warnings(record=True) as w:\n"
             "    warnings.simplefilter('always')\n"
-            "    ok = sparse.native.available(torch.zeros(0))\n"
+            "    ok = sparse.backend_for(torch.zeros(0)) is sparse.NATIVE\n"
             "x = sparse.SparseTensor(torch.ones(3, 2), torch.tensor([[0, 0, 0, 0], [0, 0, 0, 1], [0, 1, 0, 0]]))\n"
             "y = sparse.SubMConv3d(2, 4)(x)\n"
             "print(ok, len(y), [str(m.message) for m in w])")

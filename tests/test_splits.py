@@ -41,7 +41,7 @@ def test_the_test_layouts_differ_as_named():
 
 
 def test_fan_towns_have_junctions_of_five_or_more_streets(tmp_path):
-    from lidarnav.sim.driver import drivable_core
+    from lidarnav.sim.route import drivable_core
 
     core = drivable_core(read_osm(splits.write_town("test-3", tmp_path)).graph())
     assert town.test_layout(3) == "fan" and max(d for _, d in core.degree()) >= 5
@@ -152,7 +152,7 @@ def test_a_town_of_narrow_roads_offers_no_recovery_start_and_says_why(tmp_path):
 
 def test_a_tour_visits_a_fixed_subset_of_a_large_towns_junctions_within_its_length(tmp_path):
     from lidarnav.eval import scenarios
-    from lidarnav.sim.driver import lane_path
+    from lidarnav.sim.lanepath import lane_path
 
     graph = read_osm(splits.write_town("test-0", tmp_path)).graph()
     targets = scenarios.tour_targets(graph, "test-0")

@@ -18,17 +18,20 @@ import torch
 from scipy.stats import mannwhitneyu
 
 from lidarnav.cli import main
-from lidarnav.data.dataset import MANEUVERS, PrepareConfig, SampleCache, collate, prepare
+from lidarnav.data.cache import SampleCache, collate
+from lidarnav.data.drive import MANEUVERS
 from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
 from lidarnav.data.labels import LabelConfig
+from lidarnav.data.prepare import PrepareConfig, prepare
 from lidarnav.data.routemap import MapConfig
 from lidarnav.models.checkpoint import FORMAT_VERSION, load_policy, read_checkpoint, save_checkpoint
 from lidarnav.models.evidential import NIG
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.train.distributed import DistContext
 from lidarnav.train.config import TrainConfig, load_config, preset, preset_notes
-from lidarnav.train.trainer import (BEST_FILE, HISTORY_FILE, RESUME_FILE, SWA_FILE, FrameSampler, Trainer, auroc,
-                                   open_samples, policy_loss, run_policy)
+from lidarnav.train.sampling import FrameSampler, open_samples
+from lidarnav.train.trainer import BEST_FILE, HISTORY_FILE, RESUME_FILE, SWA_FILE, Trainer, policy_loss, run_policy
+from lidarnav.train.validation import auroc
 
 from test_dataset import make_drive  # real KITTI scans with real OXTS as a drive
 

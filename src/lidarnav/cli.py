@@ -19,15 +19,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 COMMANDS = [
     ("lidarnav.commands", "add_info"),
     ("lidarnav.sim.simulate", "add_simulate"),
-    ("lidarnav.data.dataset", "add_prepare"),
+    ("lidarnav.data.prepare", "add_prepare"),
     ("lidarnav.data.rosbag", "add_bag"),
-    ("lidarnav.eval.efficiency", "add_bench"),
+    ("lidarnav.eval.bench", "add_bench"),
     ("lidarnav.eval.commands", "add_drive"),
     ("lidarnav.eval.commands", "add_report"),
     ("lidarnav.eval.commands", "add_demo"),
     ("lidarnav.eval.probe", "add_probe"),
     ("lidarnav.train.trainer", "add_train"),
-    ("lidarnav.models.checkpoint", "add_average"),
+    ("lidarnav.models.average", "add_average"),
 ]
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from lidarnav.sparse import native, voxelize
+from lidarnav.sparse import backend_for, voxelize
 
 VOXEL_SIZE = 0.2  # m, the paper's quantization
 MIN_RANGE = 3.0  # m
@@ -22,8 +22,9 @@ def filter_points(points: np.ndarray | torch.Tensor, min_range: float = MIN_RANG
     pts = torch.as_tensor(points, dtype=torch.float32)
     if pts.ndim != 2 or pts.shape[1] < 3:
         raise ValueError(f"points must be [N, C >= 3] with x y z first, got shape {tuple(pts.shape)}")
-    if native.available(pts):
-        return native.filter_points(pts, min_range)
+    kept = backend_for(pts).filter_points(pts, min_range)  # None: the torch ops below
+    if kept is not None:
+        return kept
     x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
     # squared ranges (no square root); a sum is finite exactly when all of its terms are, so one
     # check covers every column (a squared range that overflows is dropped too)

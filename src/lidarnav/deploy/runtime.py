@@ -13,7 +13,8 @@ The policy is a `lidarnav.models.Policy` (or any module honouring its contract:
 `policy(lidar: SparseTensor, route_map: Tensor [1, 2, S, S] in [0, 1] | None)` returns
 `(x [1, K], nig)`, nig None for a deterministic head or (gamma, nu, alpha, beta) each [1, K]; a
 truthy `uses_map` says it takes maps; a policy whose config has route_points > 0 is also given
-the route ahead, `route` [1, P, 2], as a third argument) or a checkpoint file (`load_policy`).
+the route ahead, `route` [1, P, 2], as a third argument) or a checkpoint file (read by
+`models.checkpoint.load_policy`; `stored_prepare` gives the PrepareConfig it was trained with).
 """
 
 from __future__ import annotations
@@ -26,15 +27,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from lidarnav.data.dataset import PrepareConfig
 from lidarnav.data.localise import MapLocaliser, localiser_for
 from lidarnav.data.points import prepare_points
+from lidarnav.data.prepare import PrepareConfig
 from lidarnav.data.routemap import ROUTE_CHANNEL, RouteMapper, match_to_route
 from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
 from lidarnav.deploy.odometry import OdometryEKF
-from lidarnav.models import checkpoint
+from lidarnav.models.checkpoint import load_policy
 from lidarnav.models.evidential import epistemic_var, predictive_var
-from lidarnav.models.policy import Policy
 from lidarnav.sparse import sparse_collate
 
 
@@ -104,12 +104,10 @@ class _RouteTrack:
         return self.progress
 
 
-def load_policy(path: str | os.PathLike) -> tuple[Policy, PrepareConfig | None]:
-    """A policy from a checkpoint (format and version checked by models.checkpoint) and the
-    training cache's PrepareConfig stored with it, if any."""
-    policy, record = checkpoint.load_policy(path)
+def stored_prepare(record: dict) -> PrepareConfig | None:
+    """The PrepareConfig of the training cache that a checkpoint dict (`models.checkpoint`) stored, if any."""
     prepare = record.get("prepare_config")
-    return policy, None if prepare is None else PrepareConfig.from_json(prepare)
+    return None if prepare is None else PrepareConfig.from_json(prepare)
 
 
 class Runtime:
@@ -140,8 +138,8 @@ class Runtime:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
-            policy, stored = load_policy(policy)
-            prepare = prepare or stored
+            policy, record = load_policy(policy)
+            prepare = prepare or stored_prepare(record)
         self.prepare = prepare = prepare or PrepareConfig()
         self.policy = policy.eval()
         self.uses_map = bool(getattr(policy, "uses_map", False))

@@ -30,8 +30,9 @@ from lidarnav.data.osm import RoadNetwork, read_osm
 from lidarnav.data.routemap import MapConfig, RouteMapper
 from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
 from lidarnav.eval import metrics
-from lidarnav.sim.driver import DriverParams, ExpertDriver, LanePath
+from lidarnav.sim.expert import DriverParams, ExpertDriver
 from lidarnav.sim.faults import FaultConfig, FaultInjector
+from lidarnav.sim.lanepath import LanePath
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor, WheelOdometry
 from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState

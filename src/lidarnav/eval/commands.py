@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from lidarnav.deploy.fusion import check_window
-from lidarnav.deploy.runtime import Runtime, load_policy
+from lidarnav.deploy.runtime import Runtime, stored_prepare
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
                                        run_episode)
@@ -33,6 +33,7 @@ from lidarnav.eval.report import suite_tables, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, seed_range, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
+from lidarnav.models.checkpoint import load_policy
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
 from lidarnav.sim.splits import OSM_DIR_ENV, REAL_TOWNS, SPLITS, split_towns
@@ -184,7 +185,8 @@ class _Driver:
         if job.checkpoint is None:
             return ExpertReference(timing_sigma=job.timing_sigma)
         if job.checkpoint not in self.policies:
-            self.policies[job.checkpoint] = load_policy(job.checkpoint)
+            policy, record = load_policy(job.checkpoint)
+            self.policies[job.checkpoint] = policy, stored_prepare(record)
         policy, prepare = self.policies[job.checkpoint]
         label = (f"{job.name or Path(job.checkpoint).stem}{'' if job.show_route else ' (no route)'} / {job.fusion}"
                  f"{' (repeats skipped)' if job.skip_repeated else ''}{f' (lead {job.lead_s:g} s)' if job.lead_s else ''}"
@@ -200,10 +202,9 @@ class _Driver:
         if sc.town not in self.towns:
             self.towns[sc.town] = Town.load(sc.write_town(self.folder), self.lidar, seed=0)
         town = self.towns[sc.town]
-        plan = (sc.town, sc.suite, sc.seed, sc.distance_m, sc.straight_start)  # what Scenario.planned reads
-        if plan not in self.plans:  # once per worker: a trial's rotations and controllers share it
-            self.plans[plan] = sc.planned(town.network.graph())
-        legs, census = self.plans[plan]
+        if sc.plan_key not in self.plans:  # once per worker: a trial's rotations and controllers share it
+            self.plans[sc.plan_key] = sc.planned(town.network.graph())
+        legs, census = self.plans[sc.plan_key]
         return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
                                                sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow, census)
                 for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]
@@ -243,10 +244,10 @@ def by_leg(jobs: Sequence[Job], graphs: dict) -> list[tuple[Job, float]]:
     plans, out = {}, []
     for job in jobs:
         sc = job.scenario
-        if sc not in plans:
+        if sc.plan_key not in plans:
             limit = sc.distance_m if sc.distance_m is not None else math.inf
-            plans[sc] = [min(path.length - start, limit) for path, start in sc.plan(graphs[sc.town])]
-        metres = plans[sc]
+            plans[sc.plan_key] = [min(path.length - start, limit) for path, start in sc.plan(graphs[sc.town])]
+        metres = plans[sc.plan_key]
         out += ([(job, metres[0])] if len(metres) == 1 else
                 [(replace(job, leg=i), m) for i, m in enumerate(metres)])
     return out
@@ -339,19 +340,23 @@ def _drive(args: argparse.Namespace) -> int:
 def held_scenarios(scenarios: Sequence[Scenario], strict: bool) -> tuple[list[Scenario], list[str]]:
     """The scenarios whose town can hold their suite (Scenario.plan), and why each other cannot.
     `strict`: raise the first refusal's ValueError instead (a town the user named)."""
-    kept, refused, graphs = [], [], {}
+    kept, refused, graphs, refusals = [], [], {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for sc in scenarios:
             if sc.town not in graphs:
                 graphs[sc.town] = read_osm(sc.write_town(Path(tmp))).graph()
-            try:
-                sc.plan(graphs[sc.town])
-            except ValueError as e:
-                if strict:
-                    raise
-                refused.append(f"{sc.name}: {e}")
-                continue
-            kept.append(sc)
+            if sc.plan_key not in refusals:  # a recovery start's rotations share one plan
+                try:
+                    sc.plan(graphs[sc.town])
+                    refusals[sc.plan_key] = None
+                except ValueError as e:
+                    if strict:
+                        raise
+                    refusals[sc.plan_key] = e
+            if refusals[sc.plan_key] is None:
+                kept.append(sc)
+            else:
+                refused.append(f"{sc.name}: {refusals[sc.plan_key]}")
     return kept, refused
 
 

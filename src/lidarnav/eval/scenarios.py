@@ -34,9 +34,10 @@ import numpy as np
 from lidarnav.data.osm import say_left_out, street_count
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import LoopConfig
-from lidarnav.sim.driver import (DriverParams, LanePath, drivable_core, junction_turn, lane_path, random_route,
-                                 road_edge)
+from lidarnav.sim.expert import DriverParams
 from lidarnav.sim.faults import FaultConfig
+from lidarnav.sim.lanepath import LanePath, lane_path
+from lidarnav.sim.route import drivable_core, junction_turn, random_route, road_edge
 from lidarnav.sim.vehicle import VehicleParams
 from lidarnav.sim import splits
 
@@ -74,6 +75,11 @@ class Scenario:
     def write_town(self, folder: Path) -> Path:
         """This scenario's town as OSM: the file itself, or generated into `folder` (once per name)."""
         return splits.write_town(self.town, folder)
+
+    @property
+    def plan_key(self) -> tuple:
+        """What `planned` reads: scenarios with equal keys (a recovery start's rotations) share a plan."""
+        return self.town, self.suite, self.seed, self.distance_m, self.straight_start
 
     def plan(self, graph) -> list[tuple[LanePath, float]]:
         """The legs to drive: lane paths and the arc length to start each at (`planned`)."""

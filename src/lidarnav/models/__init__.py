@@ -1,4 +1,5 @@
-"""lidarnav.models: the LiDAR encoders, the map encoder, the control head and the policy."""
+"""lidarnav.models: the LiDAR encoders, the map encoder, the control head, the policy, and its
+checkpoints (`checkpoint`) and their weight averages (`average`)."""
 
 from .evidential import NIG, epistemic_var, hybrid_loss, nig_from_raw, predictive_var
 from .fastlidarnet import FastLiDARNetBackbone

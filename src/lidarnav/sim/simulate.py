@@ -22,9 +22,11 @@ import numpy as np
 
 from lidarnav.data.drive import DriveWriter
 from lidarnav.data.osm import read_osm
-from lidarnav.sim.driver import SEEK_SIDES, DriverParams, ExpertDriver, lane_path, random_route
 from lidarnav.sim import splits
+from lidarnav.sim.expert import DriverParams, ExpertDriver
+from lidarnav.sim.lanepath import lane_path
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
+from lidarnav.sim.route import SEEK_SIDES, random_route
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor
 from lidarnav.sim.town import TownSpec, write_town
 from lidarnav.sim.vehicle import Vehicle, VehicleParams
@@ -72,7 +74,7 @@ def simulate_drive(town: str | int, out: str | os.PathLike, km: float, seed: int
     how far it went. `seed` fixes the world details, the route, the driver's steering disturbance
     and all sensor noise: the same arguments give the same bits. `gps_sigma`: the logged GPS
     fixes' error (m per axis, sensors.CoarseGps). `seek_turn_deg`: plan the route through the
-    corners that turn by at least that many degrees, towards `seek_side` (driver.random_route's
+    corners that turn by at least that many degrees, towards `seek_side` (route.random_route's
     seek_turn and seek_side).
     `town_spec`: how a procedural town (an integer `town`) is generated.
     """

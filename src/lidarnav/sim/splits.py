@@ -78,7 +78,7 @@ def real_centre(path: str | os.PathLike, half_m: float = REAL_HALF_M, step_m: fl
     or more streets in the drivable core) of an OSM file; of candidate centres on a `step_m` grid,
     ties going to the one nearest the file's centre. A rule, so that no town's part was chosen."""
     from lidarnav.data.osm import read_osm
-    from lidarnav.sim.driver import drivable_core
+    from lidarnav.sim.route import drivable_core
 
     net = read_osm(path)
     core = drivable_core(net.graph())

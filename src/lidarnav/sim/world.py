@@ -463,6 +463,51 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
     `region` = (xmin, ymin, xmax, ymax) in metres keeps only roads and buildings that touch it.
     Raises ValueError when no drivable road is left.
     """
+    net = _network(source, region)
+    terrain = Terrain(seed, config.terrain_amplitude, config.terrain_wavelength)
+    corners = junction_corners(net.roads, config.kerb_radius)
+    site = _Site(_Mesh(), terrain, RoadClearance(net.roads, corners), config)
+    found = _Furniture()
+    curbs = np.array([_road(site, road, np.random.default_rng([seed, 1, ri]), found)
+                      for ri, road in enumerate(net.roads)])
+    rng = np.random.default_rng([seed, 3])
+    for c in corners:
+        _junction_corner(site, c, float(min(curbs[list(c.roads)])), rng)
+    rng = np.random.default_rng([seed, 2])  # one stream, drawn in this order
+    houses, rings = _buildings(site, net, rng)
+    _fences(site, list(net.fences), houses, rng)
+    trees = _trees(site, np.concatenate(found.trees + [net.trees.reshape(-1, 2)]), rng)
+    _poles(site, np.concatenate(found.poles) if found.poles else np.zeros((0, 2)), rng)
+    cars = _parked_cars(site, np.concatenate(found.cars) if found.cars else np.zeros((0, 5)), rng)
+    _ground(site, np.concatenate([r.xy for r in net.roads] + rings))
+    verts, faces, mat, refl = site.mesh.finish()
+    return World(verts, faces, mat, np.clip(refl, 0, 1), net, terrain, cars, houses, trees.reshape(-1, 2), seed)
+
+
+@dataclass
+class _Site:
+    """What every part of the world is built on: the mesh it is added to, the terrain under it,
+    the roads' clearance it keeps and the config."""
+
+    mesh: _Mesh
+    terrain: Terrain
+    clear: RoadClearance
+    config: WorldConfig
+
+
+@dataclass
+class _Furniture:
+    """What the roads place and `build_world` builds after them, each a list of arrays: tree and
+    pole positions [n, 2] and parked cars [n, 5] (x, y, yaw, length, width)."""
+
+    trees: list[np.ndarray] = field(default_factory=list)
+    poles: list[np.ndarray] = field(default_factory=list)
+    cars: list[np.ndarray] = field(default_factory=list)
+
+
+def _network(source: RoadNetwork | str | os.PathLike, region: tuple[float, float, float, float] | None) -> RoadNetwork:
+    """The network of `source`, with only the roads, buildings, trees and fences that touch `region`;
+    ValueError when no road is left."""
     net = source if isinstance(source, RoadNetwork) else read_osm(source)
     if region is not None:
         x0, y0, x1, y1 = region
@@ -476,120 +521,135 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
                           [f for f in net.fences if inside(f)])
     if not net.roads:
         raise ValueError("no drivable roads to build a world from")
-    cfg = config
-    terrain = Terrain(seed, cfg.terrain_amplitude, cfg.terrain_wavelength)
-    corners = junction_corners(net.roads, cfg.kerb_radius)
-    clear = RoadClearance(net.roads, corners)
-    mesh = _Mesh()
-    trees, poles, cars = [], [], []
-    curb_of = np.zeros(len(net.roads))  # each road's curb height, for the corners between roads
+    return net
 
-    for ri, road in enumerate(net.roads):
-        rng = np.random.default_rng([seed, 1, ri])
-        p = _resample(road.xy, cfg.step)
-        if len(p) < 2:
+
+def _curb_height(road: Road, rng: np.random.Generator, cfg: WorldConfig) -> float:
+    """A road's curb height: none off `URBAN` roads and on some urban ones, low on some, standard on the rest."""
+    kind = rng.random()
+    if road.highway not in URBAN or kind < cfg.curb_missing_prob:
+        return 0.0
+    if kind < cfg.curb_missing_prob + cfg.curb_low_prob:
+        return rng.uniform(0.03, 0.08)
+    return cfg.curb_height + rng.uniform(-0.02, 0.02)
+
+
+def _road(site: _Site, road: Road, rng: np.random.Generator, found: _Furniture) -> float:
+    """One road: its crowned carriageway, parking bays (their cars into `found`), kerbs on both
+    sides, the poles and trees along it (into `found`) and perhaps a dashed centre line; its curb
+    height (0: none)."""
+    cfg = site.config
+    p = _resample(road.xy, cfg.step)
+    if len(p) < 2:
+        return 0.0
+    t, nrm, s = _frames(p)
+    n = len(p)
+    hw = road.width / 2
+    crown = cfg.crown_slope * hw
+    curb0 = _curb_height(road, rng, cfg)
+    for side in (-1.0, 1.0):
+        edge = np.full(n, hw)
+        curb = np.full(n, curb0)
+        if curb0 > 0:
+            curb[_runs(rng, n, cfg.driveway_prob, (2, 3))] = 0.02
+            if road.highway in HOUSING and rng.random() < cfg.bay_prob and s[-1] > 40:
+                bay, cars = _parking_bays(p, t, nrm, s, hw, side, rng, cfg)
+                edge[bay] = hw + cfg.bay_width
+                found.cars.append(cars)
+        # carriageway half (crowned) and bay, both asphalt
+        v, f = _strip(p, nrm, 0.0, side * hw, crown, 0.0, site.terrain)
+        site.mesh.add(v, f, Material.ASPHALT)
+        wide = (edge[:-1] > hw + 0.01) | (edge[1:] > hw + 0.01)
+        v, f = _strip(p, nrm, side * hw, side * edge, 0.0, 0.0, site.terrain, keep=wide)
+        site.mesh.add(v, f, Material.ASPHALT)
+        if curb0 <= 0:
             continue
-        t, nrm, s = _frames(p)
-        n = len(p)
-        hw = road.width / 2
-        crown = cfg.crown_slope * hw
-        urban = road.highway in URBAN
-        kind = rng.random()
-        if not urban or kind < cfg.curb_missing_prob:
-            curb0 = 0.0
-        elif kind < cfg.curb_missing_prob + cfg.curb_low_prob:
-            curb0 = rng.uniform(0.03, 0.08)
-        else:
-            curb0 = cfg.curb_height + rng.uniform(-0.02, 0.02)
-        curb_of[ri] = curb0
-        for side in (-1.0, 1.0):
-            edge = np.full(n, hw)
-            curb = np.full(n, curb0)
-            if curb0 > 0:
-                curb[_runs(rng, n, cfg.driveway_prob, (2, 3))] = 0.02
-                if road.highway in HOUSING and rng.random() < cfg.bay_prob and s[-1] > 40:
-                    bay = _runs(rng, n, 0.04, (8, 25)) & (s > 12) & (s < s[-1] - 12)
-                    edge[bay] = hw + cfg.bay_width
-                    slots = np.flatnonzero(bay)[::3]  # a slot every 3 steps (~6 m)
-                    slots = slots[rng.random(len(slots)) < cfg.car_fill]
-                    pos = p[slots] + side * nrm[slots] * (hw + cfg.bay_width / 2)
-                    yaw = np.arctan2(t[slots, 1], t[slots, 0])
-                    cars.append(np.column_stack([pos, yaw, rng.uniform(3.9, 4.9, len(slots)),
-                                                 rng.uniform(1.7, 1.95, len(slots))]))
-            # carriageway half (crowned) and bay, both asphalt
-            v, f = _strip(p, nrm, 0.0, side * hw, crown, 0.0, terrain)
-            mesh.add(v, f, Material.ASPHALT)
-            wide = (edge[:-1] > hw + 0.01) | (edge[1:] > hw + 0.01)
-            v, f = _strip(p, nrm, side * hw, side * edge, 0.0, 0.0, terrain, keep=wide)
-            mesh.add(v, f, Material.ASPHALT)
-            if curb0 <= 0:
-                continue
-            sw = rng.uniform(*cfg.sidewalk_width)
-            # curbs, sidewalks and verges vanish where they would lie on another carriageway
-            face_ok = clear(_quad_centres(p, nrm, side * edge, side * edge)) > -0.05
-            v, f = _strip(p, nrm, side * edge, side * edge, 0.0, curb, terrain, keep=face_ok)
-            mesh.add(v, f, Material.CURB)
-            walk_ok = clear(_quad_centres(p, nrm, side * edge, side * (edge + sw))) > 0.0
-            v, f = _strip(p, nrm, side * edge, side * (edge + sw), curb, curb, terrain, keep=walk_ok)
-            mesh.add(v, f, Material.SIDEWALK)
-            out = edge + sw + cfg.verge_width
-            verge_ok = clear(_quad_centres(p, nrm, side * (edge + sw), side * out)) > 0.0
-            v, f = _strip(p, nrm, side * (edge + sw), side * out, curb, -0.03, terrain, keep=verge_ok)
-            mesh.add(v, f, Material.GROUND)
-            # street furniture: poles at the curb, trees in the verge
-            if side > 0 or rng.random() < 0.3:
-                at = np.cumsum(rng.uniform(*cfg.pole_spacing, int(s[-1] / cfg.pole_spacing[0]) + 1))
-                i = np.searchsorted(s, at[at < s[-1]])
-                poles.append(p[i] + side * nrm[i] * (edge[i] + 0.5)[:, None])
-            if rng.random() < cfg.tree_prob:
-                at = np.cumsum(rng.uniform(*cfg.tree_spacing, int(s[-1] / cfg.tree_spacing[0]) + 1))
-                i = np.searchsorted(s, at[at < s[-1]])
-                trees.append(p[i] + side * nrm[i] * (edge[i] + sw + rng.uniform(0.5, 1.5, len(i)))[:, None])
+        sw = rng.uniform(*cfg.sidewalk_width)
+        _kerb(site, p, nrm, side * edge, side, sw, cfg.verge_width, curb)
+        # street furniture: poles at the curb, trees in the verge
+        if side > 0 or rng.random() < 0.3:
+            at = np.cumsum(rng.uniform(*cfg.pole_spacing, int(s[-1] / cfg.pole_spacing[0]) + 1))
+            i = np.searchsorted(s, at[at < s[-1]])
+            found.poles.append(p[i] + side * nrm[i] * (edge[i] + 0.5)[:, None])
+        if rng.random() < cfg.tree_prob:
+            at = np.cumsum(rng.uniform(*cfg.tree_spacing, int(s[-1] / cfg.tree_spacing[0]) + 1))
+            i = np.searchsorted(s, at[at < s[-1]])
+            found.trees.append(p[i] + side * nrm[i] * (edge[i] + sw + rng.uniform(0.5, 1.5, len(i)))[:, None])
+    if not road.oneway and road.width >= 5.5 and rng.random() < cfg.marking_prob:
+        dash = (np.floor(s / 3.0).astype(int) % 3 == 0)[:-1] & (s[:-1] > 8) & (s[1:] < s[-1] - 8)
+        v, f = _strip(p, nrm, -0.06, 0.06, crown + 0.005, crown + 0.005, site.terrain, keep=dash)
+        site.mesh.add(v, f, Material.MARKING)
+    return curb0
 
-        if not road.oneway and road.width >= 5.5 and rng.random() < cfg.marking_prob:
-            dash = (np.floor(s / 3.0).astype(int) % 3 == 0)[:-1] & (s[:-1] > 8) & (s[1:] < s[-1] - 8)
-            v, f = _strip(p, nrm, -0.06, 0.06, crown + 0.005, crown + 0.005, terrain, keep=dash)
-            mesh.add(v, f, Material.MARKING)
 
-    # junction corners: asphalt out to the kerb arc, then (between kerbed roads) curb, sidewalk, verge
-    rng = np.random.default_rng([seed, 3])
-    for c in corners:
-        to_corner = c.corner - c.arc
-        reach = np.linalg.norm(to_corner, axis=1)
-        inward = to_corner / np.maximum(reach, 1e-9)[:, None]
-        for f0, f1 in ((0.0, 0.4), (0.4, 0.75), (0.75, 1.0)):  # rings, so the surface follows the terrain
-            v, f = _strip(c.arc, inward, f0 * reach, f1 * reach, 0.0, 0.0, terrain)
-            mesh.add(v, f, Material.ASPHALT)
-        curb = float(min(curb_of[list(c.roads)]))
-        if curb <= 0:
-            continue
-        out = (c.arc - c.centre) / c.radius  # radial, towards the road: the sidewalk lies at negative offsets
-        sw = min(rng.uniform(*cfg.sidewalk_width), 0.6 * c.radius)
-        verge = min(cfg.verge_width, 0.9 * c.radius - sw)
-        v, f = _strip(c.arc, out, 0.0, 0.0, 0.0, curb, terrain, keep=clear(_quad_centres(c.arc, out, 0.0, 0.0)) > -0.05)
-        mesh.add(v, f, Material.CURB)
-        walk_ok = clear(_quad_centres(c.arc, out, 0.0, -sw)) > 0.0
-        v, f = _strip(c.arc, out, 0.0, -sw, curb, curb, terrain, keep=walk_ok)
-        mesh.add(v, f, Material.SIDEWALK)
-        verge_ok = clear(_quad_centres(c.arc, out, -sw, -sw - verge)) > 0.0
-        v, f = _strip(c.arc, out, -sw, -sw - verge, curb, -0.03, terrain, keep=verge_ok)
-        mesh.add(v, f, Material.GROUND)
+def _parking_bays(p, t, nrm, s, hw: float, side: float, rng: np.random.Generator,
+                  cfg: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Parking bays along one side of a road of half width `hw` (polyline p, tangents t, left
+    normals nrm, arc length s): where they lie (mask over p) and the cars parked in them [n, 5]
+    (x, y, yaw, length, width)."""
+    bay = _runs(rng, len(p), 0.04, (8, 25)) & (s > 12) & (s < s[-1] - 12)
+    slots = np.flatnonzero(bay)[::3]  # a slot every 3 steps (~6 m)
+    slots = slots[rng.random(len(slots)) < cfg.car_fill]
+    pos = p[slots] + side * nrm[slots] * (hw + cfg.bay_width / 2)
+    yaw = np.arctan2(t[slots, 1], t[slots, 0])
+    return bay, np.column_stack([pos, yaw, rng.uniform(3.9, 4.9, len(slots)), rng.uniform(1.7, 1.95, len(slots))])
 
-    # buildings: OSM footprints, plus generated houses along empty streets
-    rng = np.random.default_rng([seed, 2])
+
+def _kerb(site: _Site, line: np.ndarray, nrm: np.ndarray, at, outward: float, sidewalk: float, verge: float,
+          curb) -> None:
+    """A curb at offset `at` along `line` (offsets along `nrm`), then a sidewalk `sidewalk` m wide
+    and a grass verge `verge` m wide ramping down to the ground, both towards `outward` (+1 or -1);
+    each vanishes where it would lie on a carriageway."""
+    walk = at + outward * sidewalk
+    out = walk + outward * verge
+    clear, terrain = site.clear, site.terrain
+    v, f = _strip(line, nrm, at, at, 0.0, curb, terrain, keep=clear(_quad_centres(line, nrm, at, at)) > -0.05)
+    site.mesh.add(v, f, Material.CURB)
+    v, f = _strip(line, nrm, at, walk, curb, curb, terrain, keep=clear(_quad_centres(line, nrm, at, walk)) > 0.0)
+    site.mesh.add(v, f, Material.SIDEWALK)
+    v, f = _strip(line, nrm, walk, out, curb, -0.03, terrain, keep=clear(_quad_centres(line, nrm, walk, out)) > 0.0)
+    site.mesh.add(v, f, Material.GROUND)
+
+
+def _junction_corner(site: _Site, c: JunctionCorner, curb: float, rng: np.random.Generator) -> None:
+    """A junction corner paved with asphalt out to its kerb arc, and (between kerbed roads, `curb` > 0)
+    the kerb along the arc."""
+    to_corner = c.corner - c.arc
+    reach = np.linalg.norm(to_corner, axis=1)
+    inward = to_corner / np.maximum(reach, 1e-9)[:, None]
+    for f0, f1 in ((0.0, 0.4), (0.4, 0.75), (0.75, 1.0)):  # rings, so the surface follows the terrain
+        v, f = _strip(c.arc, inward, f0 * reach, f1 * reach, 0.0, 0.0, site.terrain)
+        site.mesh.add(v, f, Material.ASPHALT)
+    if curb <= 0:
+        return
+    out = (c.arc - c.centre) / c.radius  # radial, towards the road: the sidewalk lies at negative offsets
+    sw = min(rng.uniform(*site.config.sidewalk_width), 0.6 * c.radius)
+    verge = min(site.config.verge_width, 0.9 * c.radius - sw)
+    _kerb(site, c.arc, out, 0.0, -1.0, sw, verge, curb)
+
+
+def _buildings(site: _Site, net: RoadNetwork, rng: np.random.Generator) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The walls of the OSM footprints and of houses generated along empty streets; the houses and
+    all footprints."""
+    cfg = site.config
     footprints = [b.xy for b in net.buildings if len(b.xy) >= 3]
     heights = [b.height or rng.uniform(4.0, 10.0) for b in net.buildings if len(b.xy) >= 3]
-    houses = place_houses(net.roads, rng, footprints, cfg, clear) if cfg.houses else []
+    houses = place_houses(net.roads, rng, footprints, cfg, site.clear) if cfg.houses else []
     heights += list(rng.uniform(3.5, 7.5, len(houses)))
     rings = footprints + houses
     if rings:
-        base = np.array([terrain(r[:, 0], r[:, 1]).min() for r in rings]) - cfg.wall_depth
+        base = np.array([site.terrain(r[:, 0], r[:, 1]).min() for r in rings]) - cfg.wall_depth
         v, f, idx = _walls(rings, base, base + cfg.wall_depth + np.asarray(heights))
-        mesh.add(v, f, Material.WALL, REFLECTANCE[Material.WALL] * rng.uniform(0.6, 1.5, len(rings))[idx])
-    # garden fences along the street side of some generated lots
-    fences = list(net.fences)
+        site.mesh.add(v, f, Material.WALL, REFLECTANCE[Material.WALL] * rng.uniform(0.6, 1.5, len(rings))[idx])
+    return houses, rings
+
+
+def _fences(site: _Site, fences: list[np.ndarray], houses: list[np.ndarray], rng: np.random.Generator) -> None:
+    """The OSM fence lines and garden fences along the street side of some generated lots, except
+    where near a carriageway."""
+    clear, terrain = site.clear, site.terrain
     for h in houses:
-        if rng.random() < cfg.fence_prob:
+        if rng.random() < site.config.fence_prob:
             front = h[[2, 3]] if clear(h[[2, 3]]).mean() < clear(h[[0, 1]]).mean() else h[[0, 1]]
             u = (front[1] - front[0]) / np.linalg.norm(front[1] - front[0])
             push = np.array([u[1], -u[0]])
@@ -597,69 +657,75 @@ def build_world(source: RoadNetwork | str | os.PathLike, seed: int = 0,
                 push = -push  # towards the road
             d = rng.uniform(1.0, 2.0)
             fences.append(front + push * d + u * np.array([[-4.0], [4.0]]))
-    if fences:
-        a = np.concatenate([f[:-1] for f in fences])
-        b = np.concatenate([f[1:] for f in fences])
-        keep = clear((a + b) / 2) > 0.5
-        a, b = a[keep], b[keep]
-        za, zb = terrain(a[:, 0], a[:, 1]) - 0.1, terrain(b[:, 0], b[:, 1]) - 0.1
-        hgt = rng.uniform(1.0, 1.6, len(a))
-        m = len(a)
-        v = np.concatenate([np.column_stack([a, za]), np.column_stack([b, zb]),
-                            np.column_stack([b, zb + hgt]), np.column_stack([a, za + hgt])])
-        i = np.arange(m)
-        mesh.add(v, np.concatenate([np.stack([i, i + m, i + 2 * m], 1), np.stack([i, i + 2 * m, i + 3 * m], 1)]),
-                 Material.FENCE)
+    if not fences:
+        return
+    a = np.concatenate([f[:-1] for f in fences])
+    b = np.concatenate([f[1:] for f in fences])
+    keep = clear((a + b) / 2) > 0.5
+    a, b = a[keep], b[keep]
+    za, zb = terrain(a[:, 0], a[:, 1]) - 0.1, terrain(b[:, 0], b[:, 1]) - 0.1
+    hgt = rng.uniform(1.0, 1.6, len(a))
+    m = len(a)
+    v = np.concatenate([np.column_stack([a, za]), np.column_stack([b, zb]),
+                        np.column_stack([b, zb + hgt]), np.column_stack([a, za + hgt])])
+    i = np.arange(m)
+    site.mesh.add(v, np.concatenate([np.stack([i, i + m, i + 2 * m], 1), np.stack([i, i + 2 * m, i + 3 * m], 1)]),
+                  Material.FENCE)
 
-    # trees (OSM and generated), poles, parked cars
-    tree_xy = np.concatenate(trees + [net.trees.reshape(-1, 2)])
-    tree_xy = tree_xy[clear(tree_xy) > 1.0] if len(tree_xy) else tree_xy
-    if len(tree_xy):
-        k = len(tree_xy)
-        zt = terrain(tree_xy[:, 0], tree_xy[:, 1])
+
+def _trees(site: _Site, xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Trees (trunk and crown) at the positions `xy` [n, 2] clear of the carriageways; those positions."""
+    xy = xy[site.clear(xy) > 1.0] if len(xy) else xy
+    if len(xy):
+        k = len(xy)
+        zt = site.terrain(xy[:, 0], xy[:, 1])
         trunk_h = rng.uniform(1.8, 3.0, k)
         crown_r = rng.uniform(1.5, 3.0, k)
-        v, f = _prisms(tree_xy[:, 0], tree_xy[:, 1], zt - 0.1, zt + trunk_h + 0.5, rng.uniform(0.12, 0.3, k))
-        mesh.add(v, f, Material.TRUNK)
-        v, f = _spheroids(tree_xy[:, 0], tree_xy[:, 1], zt + trunk_h + crown_r, crown_r,
-                          crown_r * rng.uniform(0.9, 1.4, k))
-        mesh.add(v, f, Material.FOLIAGE, np.repeat(REFLECTANCE[Material.FOLIAGE] * rng.uniform(0.7, 1.3, k), len(f) // k))
-    pole_xy = np.concatenate(poles) if poles else np.zeros((0, 2))
-    pole_xy = pole_xy[clear(pole_xy) > 0.3]
-    if len(pole_xy):
-        zp = terrain(pole_xy[:, 0], pole_xy[:, 1])
-        v, f = _prisms(pole_xy[:, 0], pole_xy[:, 1], zp - 0.1, zp + rng.uniform(6.0, 8.0, len(zp)),
-                       np.full(len(zp), 0.12))
-        mesh.add(v, f, Material.POLE)
-    car = np.concatenate(cars) if cars else np.zeros((0, 5))
+        v, f = _prisms(xy[:, 0], xy[:, 1], zt - 0.1, zt + trunk_h + 0.5, rng.uniform(0.12, 0.3, k))
+        site.mesh.add(v, f, Material.TRUNK)
+        v, f = _spheroids(xy[:, 0], xy[:, 1], zt + trunk_h + crown_r, crown_r, crown_r * rng.uniform(0.9, 1.4, k))
+        site.mesh.add(v, f, Material.FOLIAGE, np.repeat(REFLECTANCE[Material.FOLIAGE] * rng.uniform(0.7, 1.3, k), len(f) // k))
+    return xy
+
+
+def _poles(site: _Site, xy: np.ndarray, rng: np.random.Generator) -> None:
+    """Street-light poles at the positions `xy` [n, 2] clear of the carriageways."""
+    xy = xy[site.clear(xy) > 0.3]
+    if len(xy):
+        zp = site.terrain(xy[:, 0], xy[:, 1])
+        v, f = _prisms(xy[:, 0], xy[:, 1], zp - 0.1, zp + rng.uniform(6.0, 8.0, len(zp)), np.full(len(zp), 0.12))
+        site.mesh.add(v, f, Material.POLE)
+
+
+def _parked_cars(site: _Site, car: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Parked cars (body and cabin boxes) [n, 5] (x, y, yaw, length, width), but those on another
+    road's carriageway (a bay that runs past a junction); the cars built."""
     if len(car):
-        # cars must not stand on another road's carriageway (a bay that runs past a junction)
-        car = car[clear(car[:, :2]) > 0.5]
+        car = car[site.clear(car[:, :2]) > 0.5]
     if len(car):
-        zc = terrain(car[:, 0], car[:, 1])
+        zc = site.terrain(car[:, 0], car[:, 1])
         paint = REFLECTANCE[Material.CAR] * rng.uniform(0.3, 1.6, len(car))
         v1, f1 = _boxes(car[:, 0], car[:, 1], zc + 0.25, zc + 0.95, car[:, 3], car[:, 4], car[:, 2])
         back = -0.1 * car[:, 3]
         v2, f2 = _boxes(car[:, 0] + back * np.cos(car[:, 2]), car[:, 1] + back * np.sin(car[:, 2]),
                         zc + 0.95, zc + 1.45, 0.55 * car[:, 3], car[:, 4] - 0.1, car[:, 2])
-        mesh.add(np.concatenate([v1, v2]), np.concatenate([f1, f2 + len(v1)]), Material.CAR,
-                 np.clip(np.concatenate([np.repeat(paint, 12), np.repeat(paint, 12)]), 0, 1))
+        site.mesh.add(np.concatenate([v1, v2]), np.concatenate([f1, f2 + len(v1)]), Material.CAR,
+                      np.clip(np.concatenate([np.repeat(paint, 12), np.repeat(paint, 12)]), 0, 1))
+    return car
 
-    # the ground: a grid over everything, 3 cm under the road edges
-    allxy = np.concatenate([r.xy for r in net.roads] + rings)
-    lo, hi = allxy.min(0) - cfg.margin, allxy.max(0) + cfg.margin
+
+def _ground(site: _Site, xy: np.ndarray) -> None:
+    """The ground: a grid `margin` m beyond the points `xy` (roads and footprints), 3 cm under the road edges."""
+    cfg, terrain = site.config, site.terrain
+    lo, hi = xy.min(0) - cfg.margin, xy.max(0) + cfg.margin
     gx = np.arange(lo[0], hi[0] + cfg.ground_cell, cfg.ground_cell)
     gy = np.arange(lo[1], hi[1] + cfg.ground_cell, cfg.ground_cell)
     X, Y = np.meshgrid(gx, gy)
     v = np.column_stack([X.ravel(), Y.ravel(), terrain(X.ravel(), Y.ravel()) - 0.03])
     nx_ = len(gx)
     i = (np.arange(len(gy) - 1)[:, None] * nx_ + np.arange(nx_ - 1)[None]).ravel()
-    mesh.add(v, np.concatenate([np.stack([i, i + 1, i + nx_], 1), np.stack([i + 1, i + nx_ + 1, i + nx_], 1)]),
-             Material.GROUND)
-
-    verts, faces, mat, refl = mesh.finish()
-    return World(verts, faces, mat, np.clip(refl, 0, 1), net, terrain, car, houses,
-                 tree_xy.reshape(-1, 2), seed)
+    site.mesh.add(v, np.concatenate([np.stack([i, i + 1, i + nx_], 1), np.stack([i + 1, i + nx_ + 1, i + nx_], 1)]),
+                  Material.GROUND)
 
 
 def plot_topdown(world: World, path_xy: np.ndarray | None = None, out: str | os.PathLike = "town.png",

@@ -9,163 +9,24 @@ missing input sites contributing nothing: exactly torch.nn.functional.conv3d wit
 (k - 1) // 2 and stride s, read at the output sites. The inverse conv is conv_transpose3d with
 the same stride and padding: out[s * p + o_i] += in[p] @ weight[i].
 
-Execution: float32 on CPU runs natively, output row by output row over the map's CSR row lists
-(native.list_conv; the input gradient is the transposed conv, the weight gradient
-native.weight_grad). Otherwise gather-GEMM-scatter in torch ops: the identity offset of a
-submanifold conv is one direct matmul; the other offsets are bucketed by pair count
-(kmap.ExecPlan): one gather of all pair rows, one bmm per bucket, and one sparse matmul that adds
-every product into its output row.
+Execution is the backend's (backend.backend_for, picked per call from the features): float32 on
+CPU runs natively, output row by output row over the map's CSR row lists (native.list_conv; the
+input gradient is the transposed conv, the weight gradient native.weight_grad); otherwise
+gather-GEMM-scatter in torch ops (gemm.py).
 """
 
 from __future__ import annotations
 
 import math
-import threading
 from contextlib import contextmanager
 from typing import Callable
 
 import torch
 from torch import nn
 
-from . import native
-from .kmap import CHUNK, ExecPlan, KernelMap
+from .backend import backend_for
+from .kmap import KernelMap
 from .tensor import SparseTensor
-
-_deterministic_cuda = False
-
-
-def set_deterministic(mode: bool) -> None:
-    """Deterministic scatter on CUDA: add offset by offset (each index_add_ hits a row at most
-    once, so no two float atomics meet) instead of one sparse matmul per conv.
-
-    CPU is always deterministic: its sparse matmul is row-parallel and sums each row in a fixed
-    order, and weight gradients reduce in fixed chunks, so the bits do not depend on the thread
-    count (tested).
-    """
-    global _deterministic_cuda
-    _deterministic_cuda = bool(mode)
-
-
-def _per_offset(device: torch.device) -> bool:
-    return _deterministic_cuda and device.type != "cpu"
-
-
-class _Workspace(threading.local):
-    """Reusable scratch buffers for the gathered rows and the pair products of one conv call.
-
-    Freshly allocated buffers of this size (tens of MB) cost more in first-touch page faults than
-    the gather or the GEMM that fills them; reusing them across calls and passes avoids that.
-    Thread-local, and never handed out of a conv call.
-    """
-
-    def __init__(self):
-        self.buffers: dict[tuple, torch.Tensor] = {}
-
-    def get(self, role: str, rows: int, cols: int, like: torch.Tensor) -> torch.Tensor:
-        key = (role, like.device, like.dtype)
-        buf = self.buffers.get(key)
-        if buf is None or buf.numel() < rows * cols:
-            buf = like.new_empty(max(rows * cols, 1))
-            self.buffers[key] = buf
-        return buf[: rows * cols].view(rows, cols)
-
-
-_workspace = _Workspace()
-
-
-def _gather(src: torch.Tensor, index: torch.Tensor, role: str) -> torch.Tensor:
-    """Rows `index` of src into a workspace buffer. torch.gather over the broadcast index runs
-    2-4x faster here than index_select, which copies row by row (same bits)."""
-    out = _workspace.get(role, index.numel(), src.shape[1], src)
-    return torch.gather(src, 0, index[:, None].expand(-1, src.shape[1]), out=out)
-
-
-def _bucket_gemm(rows: torch.Tensor, weight: torch.Tensor, plan: ExecPlan, transpose: bool) -> torch.Tensor:
-    """Buffer [P, C] of every pair's product: rows of bucket g times weight[offset] (or its transpose)."""
-    cols = weight.shape[1] if transpose else weight.shape[2]
-    buf = _workspace.get("products", plan.rows, cols, rows)
-    weights = weight.index_select(0, plan.offsets)
-    if transpose:
-        weights = weights.transpose(1, 2)
-    for first, g, start, m in plan.buckets:
-        stop = start + g * m
-        torch.bmm(rows[start:stop].view(g, m, -1), weights[first:first + g], out=buf[start:stop].view(g, m, cols))
-    return buf
-
-
-def _scatter_add(out: torch.Tensor, buf: torch.Tensor, kmap: KernelMap, plan: ExecPlan, to_input: bool) -> torch.Tensor:
-    """Add the buffer rows into their output rows of `out` (input rows, for the input gradient).
-
-    One sparse matmul with a cached 0/1 CSR matrix: row-parallel and in a fixed order, so the
-    bits do not depend on the thread count; set_deterministic(True) adds offset by offset on CUDA.
-    """
-    if not _per_offset(buf.device):
-        return out.addmm_(plan.scatter(to_input, buf.dtype), buf)
-    dst = kmap.in_idx if to_input else kmap.out_idx
-    for i, start, count in plan.segments:
-        out.index_add_(0, dst[i], buf[start:start + count])
-    return out
-
-
-def _pair_products(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """a^T @ b for a [G, M, Cin], b [G, M, Cout] -> [G, Cin, Cout], reduced chunk by chunk in a
-    fixed order (see CHUNK)."""
-    g, m = a.shape[:2]
-    pad = -m % CHUNK
-    if pad:
-        a = torch.cat([a, a.new_zeros(g, pad, a.shape[2])], 1)
-        b = torch.cat([b, b.new_zeros(g, pad, b.shape[2])], 1)
-    chunks = (m + pad) // CHUNK
-    a = a.reshape(g * chunks, CHUNK, a.shape[2])
-    b = b.reshape(g * chunks, CHUNK, b.shape[2])
-    return torch.bmm(a.transpose(1, 2), b).view(g, chunks, a.shape[2], b.shape[2]).sum(1)
-
-
-def _identity_or_zeros(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap, n: int, transpose: bool) -> torch.Tensor:
-    """The identity offset's direct matmul (the start of the sum), or zeros without one."""
-    if kmap.identity is None:
-        return x.new_zeros(n, weight.shape[1] if transpose else weight.shape[2])
-    w = weight[kmap.identity]
-    return x @ (w.t() if transpose else w)
-
-
-def _conv_forward(x: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> torch.Tensor:
-    if native.convolves(x, weight):
-        return native.list_conv(x, kmap.row_lists(), weight)
-    out = _identity_or_zeros(x, weight, kmap, kmap.n_out, transpose=False)
-    plan = kmap.plan()
-    if plan is not None:
-        prods = _bucket_gemm(_gather(x, plan.take_in, "rows"), weight, plan, transpose=False)
-        _scatter_add(out, prods, kmap, plan, to_input=False)
-    return out
-
-
-def _conv_backward(x, weight, kmap, grad_out, need_x: bool, need_w: bool):
-    if native.convolves(grad_out, weight):  # the input gradient is the transposed conv
-        grad_x = native.list_conv(grad_out, kmap.transposed().row_lists(), weight.transpose(1, 2)) if need_x else None
-        grad_w = native.weight_grad(x, grad_out, kmap.offset_lists()) if need_w else None
-        return grad_x, grad_w
-    plan = kmap.plan()
-    grad_x = grad_w = None
-    if plan is not None:
-        padded = torch.cat([grad_out, grad_out.new_zeros(1, grad_out.shape[1])])
-        g_rows = _gather(padded, plan.take_out, "grad_rows")
-    if need_x:
-        grad_x = _identity_or_zeros(grad_out, weight, kmap, kmap.n_in, transpose=True)
-        if plan is not None:
-            _scatter_add(grad_x, _bucket_gemm(g_rows, weight, plan, transpose=True), kmap, plan, to_input=True)
-    if need_w:
-        grad_w = torch.zeros_like(weight)
-        if kmap.identity is not None:
-            grad_w[kmap.identity] = _pair_products(x[None], grad_out[None])[0]
-        if plan is not None:
-            x_rows = _gather(x, plan.take_in, "rows")
-            per_offset = [
-                _pair_products(x_rows[start:start + g * m].view(g, m, -1), g_rows[start:start + g * m].view(g, m, -1))
-                for _, g, start, m in plan.buckets
-            ]
-            grad_w.index_copy_(0, plan.offsets, torch.cat(per_offset))
-    return grad_x, grad_w
 
 
 class _SparseConvFunction(torch.autograd.Function):
@@ -173,13 +34,14 @@ class _SparseConvFunction(torch.autograd.Function):
     def forward(ctx, feats, weight, kmap):
         ctx.kmap = kmap
         ctx.save_for_backward(feats, weight)
-        return _conv_forward(feats, weight, kmap)
+        return backend_for(feats).conv_forward(feats, weight, kmap)
 
     @staticmethod
     def backward(ctx, grad_out):
         feats, weight = ctx.saved_tensors
-        grad_feats, grad_weight = _conv_backward(
-            feats, weight, ctx.kmap, grad_out.contiguous(), ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        grad_out = grad_out.contiguous()
+        grad_feats, grad_weight = backend_for(grad_out).conv_backward(
+            feats, weight, ctx.kmap, grad_out, ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         )
         return grad_feats, grad_weight, None
 
@@ -197,16 +59,17 @@ def sparse_conv(feats: torch.Tensor, weight: torch.Tensor, kmap: KernelMap) -> t
     return _SparseConvFunction.apply(feats.contiguous(), weight, kmap)
 
 
-# ---- MAC counting -------------------------------------------------------------------------------
+# ---- conv records -------------------------------------------------------------------------------
 
 _counters: list[list[dict]] = []
 
 
 @contextmanager
-def count_macs():
-    """Collects one record per conv run inside the block: pairs, MACs (pairs x Cin x Cout), sites.
+def record_convs():
+    """Collects one record per conv run inside the block: sites in and out, pairs, channels and
+    MACs (pairs x Cin x Cout). eval.macs.count_macs adds the dense layers to a model's count.
 
-    >>> with count_macs() as layers:
+    >>> with record_convs() as layers:
     ...     model(x)
     >>> sum(l["macs"] for l in layers)
     """

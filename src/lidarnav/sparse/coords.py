@@ -6,16 +6,17 @@ collisions) and order-preserving (lexicographic in batch, x, y, z), and shifting
 spatial offset that stays inside the margin shifts its key by a constant: the kernel-map search
 relies on all three properties. Keys are int32 when the box allows (sorting and searching them is
 about twice as fast) and int64 otherwise.
+
+Everything here runs in torch ops; the native twins of the packer's bounds, the coarsening and
+voxelization are backend.Native's.
 """
 
 from __future__ import annotations
 
 import itertools
-from typing import Sequence
+from typing import Callable, Sequence
 
 import torch
-
-from . import native
 
 # Spatial margin of the packed box: offsets up to +-MARGIN voxels (kernel radius x dilation)
 # stay exact. Kernel size 3 with dilation up to 8, or kernel size up to 17, fit.
@@ -48,8 +49,6 @@ class CoordPacker:
         """The packer of the bounding box of `coords` [N, 4]."""
         if coords.shape[0] == 0:
             return cls([0] * 4, [0] * 4, coords.device, margin)
-        if native.available(coords) and coords.dtype == torch.int32:
-            return cls(*native.bounds(coords), coords.device, margin)
         lo, hi = torch.aminmax(coords, dim=0)
         return cls(lo.tolist(), hi.tolist(), coords.device, margin)
 
@@ -100,54 +99,29 @@ def block_codes(coords: torch.Tensor, stride: int) -> torch.Tensor:
     return ((rem[:, 0] * stride + rem[:, 1]) * stride + rem[:, 2]).to(torch.int32)
 
 
-def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int, job: "native.Coarsening | None" = None):
-    """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`.
+def coarse_keys(coords: torch.Tensor, packer: CoordPacker, factor: int):
+    """Sites of the stride-`factor` grid over fine `coords` [N, 4] packed by `packer`, in torch ops
+    (backend.Native.coarsen is the native twin).
 
     Returns (coarse packer, sorted unique coarse keys, coarse coords [M, 4], inverse [N], codes [N],
     lists): the coarse site of fine site i is row inverse[i], at (b, floor(x/f), floor(y/f),
-    floor(z/f)), and i lies at block_codes[i] in its block; lists are the row lists of the strided
-    conv with kernel = stride from the native path, else None. `job`: this coarsening
-    (coarse_job), already run beside other work; else it runs here.
+    floor(z/f)), and i lies at block_codes[i] in its block; lists, the row lists of the strided
+    conv with kernel = stride, come from the native twin alone (here None).
     """
     coarse_packer = packer.coarsened(factor)
-    if job is None and native.available(coords):
-        job = coarse_job(coords, packer, factor).run()
-    if job is not None:
-        coarse, keys, inverse, codes, lists = job.result()
-        return coarse_packer, keys.to(coarse_packer.dtype), coarse, inverse, codes, lists
     coarse = coords.clone()
     coarse[:, 1:] = torch.div(coords[:, 1:], factor, rounding_mode="floor")
     keys, inverse = torch.unique(coarse_packer.pack(coarse), sorted=True, return_inverse=True)
     return coarse_packer, keys, coarse_packer.unpack(keys), inverse, block_codes(coords, factor), None
 
 
-def coarse_job(coords: torch.Tensor, packer: CoordPacker, factor: int) -> "native.Coarsening":
-    """Native only: coarse_keys' coarsening as a job to run beside other work (native.neighbour_rows)."""
-    coarse_packer = packer.coarsened(factor)
-    return native.Coarsening(coords, factor, coarse_packer.lo, coarse_packer.place)
-
-
-def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Quantize points [N, C] (C >= 3: x, y, z, then any features) to voxels of `voxel_size` metres.
-
-    Returns ``(coords, feats, inverse)``: coords int32 [M, 3] = unique floor(xyz / voxel_size) in
-    lexicographic order, feats [M, C] the mean of each voxel's points, and inverse int64 [N] the
-    voxel row of every point. N = 0 gives M = 0. Non-finite points raise ValueError.
-    """
-    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] < 3:
-        raise ValueError(f"points must be a tensor [N, C>=3], got {getattr(points, 'shape', type(points))}")
-    if not points.is_floating_point():
-        raise ValueError(f"points must be floating point, got {points.dtype}")
-    if not voxel_size > 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    n, c = points.shape
-    if n == 0:
-        empty = torch.zeros(0, dtype=torch.int64, device=points.device)
-        return torch.zeros(0, 3, dtype=torch.int32, device=points.device), points.new_zeros(0, c), empty
-    if native.available(points) and points.dtype == torch.float32:
-        voxels = native.voxelize(points, voxel_size)
-        if voxels is not None:
-            return voxels  # else a value is not finite or too far out: the checks below say which
+def quantize(points: torch.Tensor, voxel_size: float, unique_inverse: Callable
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """voxelize's torch-op path (tensor.voxelize has the argument checks) on points [N > 0, C]:
+    coords int32 [M, 3], mean feats [M, C], inverse int64 [N]. `unique_inverse`: the backend's
+    step (backend.TorchOps.unique_inverse), which the native backend runs natively for the
+    dtypes its own voxelize does not take. Non-finite points, and points too far out for int32
+    coords, raise ValueError."""
     # a column sum is finite exactly when every entry is (barring float overflow, checked exactly)
     if not bool(torch.isfinite(points.sum(0)).all()) and not bool(torch.isfinite(points).all()):
         raise ValueError("points contain NaN or inf; drop non-finite points before voxelizing")
@@ -158,9 +132,9 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
     if max(abs(v) for v in lo + hi) >= 2**30:
         raise ValueError("points too far from the origin for int32 voxel coordinates")
     packer = CoordPacker([0] + [int(v) for v in lo], [0] + [int(v) for v in hi], points.device, margin=0)
-    keys, inverse = native.unique_inverse(packer.pack(grid))
+    keys, inverse = unique_inverse(packer.pack(grid))
     coords = packer.unpack(keys)[:, 1:].contiguous()
-    m = coords.shape[0]
+    m, c = coords.shape[0], points.shape[1]
     counts = torch.bincount(inverse, minlength=m).to(points.dtype)
     feats = points.new_zeros(m, c).index_add_(0, inverse, points).div_(counts[:, None])
     return coords, feats, inverse

@@ -3,8 +3,9 @@
 Built on the tensor's device with no Python loop over voxels, from exact packed keys (see
 coords.py): on CPU natively (search_rows: merge walks straight into CSR row lists), with torch ops
 by sorted search or, for 3x3x3 submanifold maps, read off the next coarser grid's neighbour table
-(half_from_parent). Offsets follow ``itertools.product(range(k), repeat=3)``:
-offset i is (ax, ay, az) - (k - 1) // 2 (times the dilation), az fastest.
+(half_from_parent). A map keeps the backend that built it (backend.py), whose steps build its
+views on first use. Offsets follow ``itertools.product(range(k), repeat=3)``: offset i is
+(ax, ay, az) - (k - 1) // 2 (times the dilation), az fastest.
 """
 
 from __future__ import annotations
@@ -13,12 +14,15 @@ import functools
 import itertools
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import torch
 
 from . import native
 from .coords import CoordPacker
+
+if TYPE_CHECKING:
+    from .backend import Backend
 
 
 def kernel_offsets(kernel_size: int, dilation: int = 1) -> list[tuple[int, int, int]]:
@@ -63,6 +67,7 @@ class ExecPlan:
     n_in: int
     n_out: int
     kernel_volume: int
+    backend: "Backend"  # the map's (its bin_order sorts the scatter's columns)
     mirrored: bool = False  # KernelMap.mirrored
     _mats: dict = field(default_factory=dict, repr=False)
 
@@ -90,7 +95,7 @@ class ExecPlan:
             n = self.n_in if to_input else self.n_out
             # destination of every buffer row, padding rows -> n (sorted behind all real rows)
             dst = torch.where(self.take_out < self.n_out, self.take_in, n) if to_input else self.take_out
-            order, counts = native.bin_order(dst, n + 1)
+            order, counts = self.backend.bin_order(dst, n + 1)
             cols = order[: self.pairs]
             crow = torch.zeros(n + 1, dtype=torch.int64, device=dst.device)
             torch.cumsum(counts[:n], 0, out=crow[1:])
@@ -118,16 +123,18 @@ class KernelMap:
     input row it reads at each offset (`table()`, `row_lists()`: the native forward on CPU).
 
     `pairs` is (in_idx, out_idx), lists of int64 rows per offset, or a function building them;
+    `backend` the backend that built the map, whose steps build its other views (backend.py);
     `table` a function building the gather table, else it is built from the pairs. `identity`:
     the offset whose pairs are (i, i) for all i (one direct matmul); `mirrored`: pair j of offset i
     is pair j of offset k^3 - 1 - i with in and out swapped (submanifold maps).
     """
 
     def __init__(self, n_in: int, n_out: int, kernel_volume: int,
-                 pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | Callable,
+                 pairs: tuple[list[torch.Tensor], list[torch.Tensor]] | Callable, backend: "Backend",
                  identity: int | None = None, mirrored: bool = False, table: Callable | None = None,
                  lists: Callable | None = None):
         self.n_in, self.n_out, self.kernel_volume = n_in, n_out, kernel_volume
+        self.backend = backend
         self.identity, self.mirrored = identity, mirrored
         self._pairs = pairs
         self._table = table
@@ -208,8 +215,8 @@ class KernelMap:
             if self.mirrored:  # input i feeds output o at offset k exactly when o reads i at k^3 - 1 - k
                 table, lists = (lambda: self.table().flip(1)), (lambda: native.mirrored_lists(self.row_lists(), kv))
             else:
-                table, lists = (lambda: transpose_table(self.table(), self.n_in)), None
-            self._transposed = KernelMap(self.n_out, self.n_in, kv, lambda: (self.out_idx, self.in_idx),
+                table, lists = (lambda: self.backend.transpose_table(self.table(), self.n_in)), None
+            self._transposed = KernelMap(self.n_out, self.n_in, kv, lambda: (self.out_idx, self.in_idx), self.backend,
                                          self.identity, self.mirrored, table=table, lists=lists)
             self._transposed._transposed = self
         return self._transposed
@@ -257,23 +264,10 @@ class KernelMap:
             n_in=self.n_in,
             n_out=self.n_out,
             kernel_volume=self.kernel_volume,
+            backend=self.backend,
             mirrored=self.mirrored,
         )
         return self._plan
-
-
-def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
-    """The gather table [n_in, k^3] of the transposed conv of a gather table [n_out, k^3] (entries
-    >= n_in none): the output each input feeds at each offset, n_out where none."""
-    if native.available(table):
-        return native.transpose_table(table, n_in)
-    n_out, kv = table.shape
-    out = torch.full(((n_in + 1) * kv,), n_out, dtype=torch.int32, device=table.device)
-    slots = table.long().clamp_(max=n_in) * kv + torch.arange(kv, device=table.device)
-    rows = torch.arange(n_out, dtype=torch.int32, device=table.device)[:, None].expand(n_out, kv)
-    mask = table < n_in
-    out[slots[mask]] = rows[mask]
-    return out.view(n_in + 1, kv)[:n_in]
 
 
 def _empty_index(device) -> torch.Tensor:
@@ -335,16 +329,16 @@ def search_half(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilat
     return torch.cat([own, found.transpose(0, 1).reshape(-1, n)])
 
 
-def map_from_half(half: torch.Tensor, kernel_size: int) -> KernelMap:
+def map_from_half(half: torch.Tensor, kernel_size: int, backend: "Backend") -> KernelMap:
     """The KernelMap of a submanifold half table (see search_half): its pairs and their mirrors,
     built on first use, and its gather table, the neighbour_table."""
     volume = kernel_size**3
     n = half.shape[1]
-    return KernelMap(n, n, volume, lambda: _half_pairs(half, volume), identity=volume // 2, mirrored=volume > 1,
-                     table=lambda: neighbour_table(half).t())
+    return KernelMap(n, n, volume, lambda: _half_pairs(half, volume, backend), backend, identity=volume // 2,
+                     mirrored=volume > 1, table=lambda: neighbour_table(half).t())
 
 
-def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+def _half_pairs(half: torch.Tensor, volume: int, backend: "Backend") -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     centre = volume // 2
     n = half.shape[1]
     dev = half.device
@@ -353,14 +347,7 @@ def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], li
     in_idx[centre] = out_idx[centre] = torch.arange(n, device=dev)
     if n == 0 or centre == 0:
         return in_idx, out_idx
-    # compact all offsets at once: (site, neighbour) pairs in offset-major order
-    if native.available(half):
-        counts, sites, nbrs = native.compact_half(half)
-    else:
-        flat = (half < n).view(-1).nonzero().squeeze(1)
-        counts = torch.searchsorted(flat, torch.arange(centre + 1, device=dev) * n).diff().tolist()
-        sites = flat.remainder(n)
-        nbrs = half.view(-1).index_select(0, flat).to(torch.int64)
+    counts, sites, nbrs = backend.compact_half(half)  # all offsets at once, offset-major
     for j, (sel, nbr) in enumerate(zip(sites.split(counts), nbrs.split(counts))):
         fwd = centre + 1 + j
         back = volume - 1 - fwd  # the mirrored offset -o
@@ -370,7 +357,7 @@ def _half_pairs(half: torch.Tensor, volume: int) -> tuple[list[torch.Tensor], li
 
 
 def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilation: int = 1,
-                beside: "native.Coarsening | None" = None) -> tuple[torch.Tensor, torch.Tensor]:
+                beside: native.Coarsening | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Native only: the row lists of a submanifold conv over sorted unique `keys`, by one merge
     walk per (x, y) column of the kernel (native.neighbour_rows, which runs the coarsening `beside`
     on one of its threads): the pairs of neighbour_table(search_half(...)), row by row."""
@@ -379,14 +366,14 @@ def search_rows(keys: torch.Tensor, packer: CoordPacker, kernel_size: int, dilat
     return native.neighbour_rows(keys, packer.deltas(_offsets(kernel_size, dilation)), beside)
 
 
-def map_from_rows(lists: tuple[torch.Tensor, torch.Tensor], kernel_size: int) -> KernelMap:
+def map_from_rows(lists: tuple[torch.Tensor, torch.Tensor], kernel_size: int, backend: "Backend") -> KernelMap:
     """The KernelMap of a submanifold conv's row lists (search_rows); its gather table, and its
     pairs (those of the half table in the table's columns after the centre), built on first use."""
     volume = kernel_size**3
     n = lists[0].numel() - 1
     table = functools.lru_cache(maxsize=None)(lambda: native.rows_table(lists, volume, n))
-    return KernelMap(n, n, volume, lambda: _half_pairs(table()[:, volume // 2 + 1:].t().contiguous(), volume),
-                     identity=volume // 2, mirrored=volume > 1, table=table, lists=lambda: lists)
+    return KernelMap(n, n, volume, lambda: _half_pairs(table()[:, volume // 2 + 1:].t().contiguous(), volume, backend),
+                     backend, identity=volume // 2, mirrored=volume > 1, table=table, lists=lambda: lists)
 
 
 def neighbour_table(half: torch.Tensor) -> torch.Tensor:
@@ -455,13 +442,14 @@ def strided_map(
     codes: torch.Tensor,
     kernel_size: int,
     stride: int,
-    child_lists: tuple[torch.Tensor, torch.Tensor] | None = None,
+    child_lists: tuple[torch.Tensor, torch.Tensor] | None,
+    backend: "Backend",
 ) -> KernelMap:
     """Map of a strided conv: output p (a coarse site) reads input s * p + o_i.
 
     For kernel size == stride (offsets 0..s-1) every input has exactly one output, its coarse
     site `inverse`, at its offset `codes` (block_codes), so the map needs no search; its row
-    lists are `child_lists` where the native coarsening made them (coords.coarse_keys). Otherwise
+    lists are `child_lists` where the native coarsening made them (backend.Native.coarsen). Otherwise
     each offset searches the coarse sites whose fine image s * p + o is an input.
     """
     n = coords.shape[0]
@@ -471,12 +459,12 @@ def strided_map(
         n_out = coarse_keys.numel()
 
         def pairs():
-            order, counts = native.bin_order(codes, volume)  # input rows, grouped by offset
+            order, counts = backend.bin_order(codes, volume)  # input rows, grouped by offset
             counts = counts.tolist()
             return list(torch.split(order, counts)), list(torch.split(inverse[order], counts))
 
-        return KernelMap(n, n_out, volume, pairs, table=lambda: child_table(codes, inverse, n_out, volume)[:n_out],
-                         lists=child_lists)
+        return KernelMap(n, n_out, volume, pairs, backend,
+                         table=lambda: child_table(codes, inverse, n_out, volume)[:n_out], lists=child_lists)
     in_idx, out_idx = [], []
     for o in _offsets(kernel_size, 1):
         shifted = coords.clone()
@@ -489,4 +477,4 @@ def strided_map(
         hit = pos >= 0
         in_idx.append(sel[hit])
         out_idx.append(pos[hit])
-    return KernelMap(n, coarse_keys.numel(), volume, (in_idx, out_idx))
+    return KernelMap(n, coarse_keys.numel(), volume, (in_idx, out_idx), backend)

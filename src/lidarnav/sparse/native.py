@@ -9,10 +9,10 @@ plain C++ without torch headers, compiled with the system compiler (``$CXX``, el
 first use into a cache (``$LIDARNAV_CACHE_DIR``, else ``~/.cache/lidarnav``) keyed by its source,
 flags and CPU, and called through ctypes on the tensors' memory.
 
-Every step has a torch-op twin: it runs on CUDA, for float64, on CPU when no compiler is found
-(with one warning), and when ``LIDARNAV_NATIVE=0`` or inside ``torch_ops_only()``. Index results
-are equal on both paths and conv results equal to rounding; the tests check both paths against
-the dense references and each other.
+This module is the bindings alone: each function runs natively, on CPU tensors of the types it
+names. Which path runs is backend.py's choice: backend.Native calls these, backend.TorchOps does
+the same steps in torch ops. The library is off when ``LIDARNAV_NATIVE=0``, inside
+``torch_ops_only()``, and when no compiler is found (with one warning).
 """
 
 from __future__ import annotations
@@ -125,19 +125,15 @@ def library_path() -> Path | None:
     return Path(lib._name) if lib is not None else None
 
 
-def available(t: torch.Tensor) -> bool:
-    """Whether the native primitives serve tensor `t` (a CPU tensor, library loaded, not disabled)."""
-    return t.device.type == "cpu" and not _forced_off and _library() is not None
-
-
-def convolves(x: torch.Tensor, weight: torch.Tensor) -> bool:
-    """Whether a conv of these features and weights runs natively (float32 on CPU)."""
-    return x.dtype == weight.dtype == torch.float32 and available(x)
+def enabled() -> bool:
+    """Whether the library is loaded and not switched off (torch_ops_only)."""
+    return not _forced_off and _library() is not None
 
 
 @contextmanager
 def torch_ops_only():
-    """Run the engine's index work with torch ops alone, as on CUDA (for tests and comparisons)."""
+    """Run the engine on torch ops alone inside the block, as on CUDA (backend.backend_for picks
+    TorchOps): for tests and comparisons."""
     global _forced_off
     _forced_off += 1
     try:
@@ -167,8 +163,6 @@ def _contiguous(t: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tens
 
 def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """torch.unique(keys, sorted=True, return_inverse=True) of int32 or int64 keys [n]."""
-    if not available(keys) or keys.dtype not in _SUFFIX:
-        return torch.unique(keys, sorted=True, return_inverse=True)
     keys = _contiguous(keys)
     n = keys.numel()
     uniq = torch.empty_like(keys)
@@ -179,8 +173,8 @@ def unique_inverse(keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def filter_points(points: torch.Tensor, min_range: float) -> torch.Tensor:
-    """Native only (data.points.filter_points has the torch path): the finite rows of float32
-    points [N, C] at least min_range from the origin, in order, the same rows as the torch path."""
+    """The finite rows of float32 points [N, C] at least min_range from the origin, in order
+    (data.points.filter_points has the torch path and gives the same rows)."""
     points = _contiguous(points)
     n, c = points.shape
     out = torch.empty(n, c, dtype=torch.float32)
@@ -189,9 +183,9 @@ def filter_points(points: torch.Tensor, min_range: float) -> torch.Tensor:
 
 
 def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
-    """Native only (coords.voxelize has the torch path and the checks): float32 points [N, C] ->
-    (coords int32 [M, 3], mean feats [M, C], inverse int64 [N]), the same as the torch path, bit
-    for bit; None when a value is not finite or a voxel lies too far out for int32 coords."""
+    """Float32 points [N, C] -> (coords int32 [M, 3], mean feats [M, C], inverse int64 [N]), the
+    same as the torch path (coords.quantize), bit for bit; None when a value is not finite or a
+    voxel lies too far out for int32 coords (the torch path says which)."""
     points = _contiguous(points)
     n, c = points.shape
     coords = torch.empty(n, 3, dtype=torch.int32)
@@ -205,8 +199,8 @@ def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, tor
 
 
 class Coarsening:
-    """Native only (coords.coarse_keys has the torch path): the stride-`factor` grid over sites
-    [N, 4] int32 whose coarse packer has bounds `lo` and place values `place`, run alone (run) or
+    """The stride-`factor` grid over sites [N, 4] int32 (coords.coarse_keys is the torch path)
+    whose coarse packer has bounds `lo` and place values `place`, run alone (run) or
     beside a neighbour search (neighbour_rows). result(): coarse coords [M, 4] int32 in key order,
     their int64 keys sum((coord - lo) * place), the coarse row of every site, its block code, and
     the row lists (row_lists) of the strided conv with kernel = stride, whose gather table is
@@ -242,7 +236,7 @@ class Coarsening:
 
 
 def bounds(coords: torch.Tensor) -> tuple[list[int], list[int]]:
-    """Native only: the smallest and largest coordinate per column of sites [N > 0, 4] int32."""
+    """The smallest and largest coordinate per column of sites [N > 0, 4] int32."""
     lo, hi = _int64([0] * 4), _int64([0] * 4)
     _library().ln_bounds(_p(_contiguous(coords)), coords.shape[0], lo, hi)
     return list(lo), list(hi)
@@ -250,8 +244,8 @@ def bounds(coords: torch.Tensor) -> tuple[list[int], list[int]]:
 
 def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torch.dtype
               ) -> tuple[torch.Tensor, bool]:
-    """Native only (CoordPacker.pack has the torch path): the keys of sites [N, 4],
-    sum((coords - lo) * place) as `dtype` (int32 or int64), and whether they strictly ascend."""
+    """The keys of sites [N, 4], sum((coords - lo) * place) as `dtype` (int32 or int64), and
+    whether they strictly ascend."""
     coords = _contiguous(coords, torch.int32)
     keys = torch.empty(coords.shape[0], dtype=dtype)
     ascending = getattr(_library(), f"ln_pack_keys_{_SUFFIX[dtype]}")(_p(coords), coords.shape[0], _int64(lo),
@@ -261,8 +255,8 @@ def pack_keys(coords: torch.Tensor, lo: list[int], place: list[int], dtype: torc
 
 def neighbour_rows(keys: torch.Tensor, deltas: list[int], beside: Coarsening | None = None
                    ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Native only: the row lists (see row_lists) of a submanifold conv over sorted unique int32 or
-    int64 `keys`: site i reads row r at offset j when keys[r] = keys[i] + deltas[j], deltas
+    """The row lists (see row_lists) of a submanifold conv over sorted unique int32 or int64
+    `keys`: site i reads row r at offset j when keys[r] = keys[i] + deltas[j], deltas
     ascending (a kernel's offsets in order). Runs on torch.get_num_threads() threads (the same
     result at any count), one of which first runs the coarsening `beside` if given."""
     keys = _contiguous(keys)
@@ -276,7 +270,7 @@ def neighbour_rows(keys: torch.Tensor, deltas: list[int], beside: Coarsening | N
 
 
 def rows_table(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int, n_in: int) -> torch.Tensor:
-    """Native only: the gather table [n_out, kv] int32 of row lists, n_in where none."""
+    """The gather table [n_out, kv] int32 of row lists, n_in where none."""
     ptr, pairs = lists
     table = torch.empty(ptr.numel() - 1, kernel_volume, dtype=torch.int32)
     _library().ln_rows_table(_p(ptr), _p(pairs), ptr.numel() - 1, kernel_volume, n_in, _p(table))
@@ -284,8 +278,8 @@ def rows_table(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int, n_i
 
 
 def compact_half(half: torch.Tensor) -> tuple[list[int], torch.Tensor, torch.Tensor]:
-    """Native only (kmap.map_from_half has the torch path): the entries below n per row of a half
-    table [h, n], and its (site, neighbour) pairs, offset-major, int64 each."""
+    """The entries below n per row of a half table [h, n], and its (site, neighbour) pairs,
+    offset-major, int64 each."""
     half = _contiguous(half, torch.int32)
     h, n = half.shape
     counts = torch.empty(h, dtype=torch.int64)
@@ -298,12 +292,8 @@ def compact_half(half: torch.Tensor) -> tuple[list[int], torch.Tensor, torch.Ten
 
 
 def bin_order(keys: torch.Tensor, bins: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The stable order of integer keys in [0, bins) and their counts:
-    (torch.sort(keys, stable=True).indices, torch.bincount(keys, minlength=bins)). The torch path
-    sorts keys of the narrowest type, which torch's CPU sort runs 1.5-2x faster than int32."""
-    if not available(keys) or keys.dtype not in _SUFFIX:
-        small = torch.uint8 if bins <= 2**8 else torch.int16 if bins <= 2**15 else torch.int32
-        return torch.sort(keys.to(small), stable=True).indices, torch.bincount(keys, minlength=bins)
+    """The stable order of int32 or int64 keys in [0, bins) and their counts:
+    (torch.sort(keys, stable=True).indices, torch.bincount(keys, minlength=bins))."""
     keys = _contiguous(keys)
     order = torch.empty(keys.numel(), dtype=torch.int64)
     counts = torch.empty(bins, dtype=torch.int64)
@@ -313,9 +303,9 @@ def bin_order(keys: torch.Tensor, bins: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 def row_lists(table: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Native only: the pairs of every output row of a gather table [n_out, kv] int32 (any strides;
-    entries >= n_in are none) in CSR form: row pointers int64 [n_out + 1] and the (offset, input
-    row) pairs int32 [pairs, 2], each row's in offset order."""
+    """The pairs of every output row of a gather table [n_out, kv] int32 (any strides; entries
+    >= n_in are none) in CSR form: row pointers int64 [n_out + 1] and the (offset, input row)
+    pairs int32 [pairs, 2], each row's in offset order."""
     n_out, kv = table.shape
     lib, threads = _library(), torch.get_num_threads()
     ptr = torch.empty(n_out + 1, dtype=torch.int64)
@@ -329,7 +319,7 @@ def row_lists(table: torch.Tensor, n_in: int) -> tuple[torch.Tensor, torch.Tenso
 def list_conv(x: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor], weight: torch.Tensor,
               scale: torch.Tensor | None = None, shift: torch.Tensor | None = None,
               residual: torch.Tensor | None = None, relu: bool = False) -> torch.Tensor:
-    """Native only: out[s] = sum over the pairs (k, r) of row s (row_lists) of x[r] @ weight[k],
+    """out[s] = sum over the pairs (k, r) of row s (row_lists) of x[r] @ weight[k],
     float32; then, fused, out * scale + shift per channel, + residual, and ReLU, each if given."""
     x, weight = x.contiguous(), weight.contiguous()
     ptr, pairs = lists
@@ -342,7 +332,7 @@ def list_conv(x: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor], weight:
 
 
 def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
-    """Native only: the gather table [n_in, kv] of the transposed conv of `table` [n_out, kv]
+    """The gather table [n_in, kv] of the transposed conv of `table` [n_out, kv]
     (entries >= n_in none): entry (i, k) the output that input i feeds at offset k, n_out where none."""
     n_out, kv = table.shape
     out = torch.empty(n_in + 1, kv, dtype=torch.int32)
@@ -351,7 +341,7 @@ def transpose_table(table: torch.Tensor, n_in: int) -> torch.Tensor:
 
 
 def mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Native only: the row lists of a mirrored map's transpose (input i feeds output o at offset k
+    """The row lists of a mirrored map's transpose (input i feeds output o at offset k
     exactly when o reads i at k^3 - 1 - k): the same rows, each pair's offset k read as
     k^3 - 1 - k, each row's pairs reversed so that their offsets ascend (the conv relies on it)."""
     ptr, pairs = lists
@@ -361,7 +351,7 @@ def mirrored_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int)
 
 
 def offset_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Native only: the pairs of row_lists regrouped offset by offset: pointers int64 [kv + 1] and
+    """The pairs of row_lists regrouped offset by offset: pointers int64 [kv + 1] and
     the (output row, input row) pairs int32 [pairs, 2], each offset's in output order."""
     row_ptr, pairs = lists
     ptr = torch.empty(kernel_volume + 1, dtype=torch.int64)
@@ -371,7 +361,7 @@ def offset_lists(lists: tuple[torch.Tensor, torch.Tensor], kernel_volume: int) -
 
 
 def weight_grad(x: torch.Tensor, grad: torch.Tensor, lists: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-    """Native only: [kv, Cin, Cout], offset k's sum over its pairs (s, r) (offset_lists) of
+    """[kv, Cin, Cout], offset k's sum over its pairs (s, r) (offset_lists) of
     x[r]^T grad[s], float32; one thread per (offset, channel tile), pairs in a fixed order (the
     same bits at any thread count)."""
     x, grad = x.contiguous(), grad.contiguous()

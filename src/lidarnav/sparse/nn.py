@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from . import native
+from .backend import backend_for
 from .conv import _SparseConvNd, _record
 from .tensor import SparseTensor
 
@@ -52,19 +52,21 @@ class BatchNorm(nn.BatchNorm1d):
 
 def conv_bn(x: SparseTensor, conv: _SparseConvNd, bn: BatchNorm, relu: bool = False,
             residual: SparseTensor | None = None) -> SparseTensor:
-    """bn(conv(x)), plus `residual`'s features, then ReLU if `relu`: in inference on CPU one native
-    pass, the BatchNorm's eval-mode affine map, the residual and the ReLU applied to each output
-    row as it is stored; otherwise the layers one by one (training, CUDA, float64)."""
+    """bn(conv(x)), plus `residual`'s features, then ReLU if `relu`: in inference, where the backend
+    has a fused pass (Backend.conv_bn: float32 on CPU, natively), one pass, the BatchNorm's
+    eval-mode affine map, the residual and the ReLU applied to each output row as it is stored;
+    otherwise the layers one by one (training, CUDA, float64)."""
     affine = bn.scale_shift()
     if (affine is not None and isinstance(conv, _SparseConvNd) and conv.bias is None and not torch.is_grad_enabled()
-            and len(x) and native.convolves(x.feats, conv.weight)):
+            and len(x)):
         conv._check(x)
         kmap, output = conv.target(x)
-        _record(kmap, conv.in_channels, conv.out_channels)
         scale, shift = affine
-        feats = native.list_conv(x.feats, kmap.row_lists(), conv.weight, scale, shift,
-                                 None if residual is None else residual.feats, relu)
-        return output(feats)
+        feats = backend_for(x.feats).conv_bn(x.feats, conv.weight, kmap, scale, shift,
+                                             None if residual is None else residual.feats, relu)
+        if feats is not None:
+            _record(kmap, conv.in_channels, conv.out_channels)
+            return output(feats)
     y = bn(conv(x))
     feats = y.feats if residual is None else y.feats + residual.feats
     return y.replace(torch.relu(feats) if relu else feats)

@@ -1,4 +1,5 @@
-"""SparseTensor: features on integer sites, and the kernel maps its layers share."""
+"""SparseTensor: features on integer sites, the kernel maps its layers share, and voxelize,
+which makes the sites of a point cloud."""
 
 from __future__ import annotations
 
@@ -6,22 +7,40 @@ from typing import Sequence
 
 import torch
 
-from . import native
-from .coords import CoordPacker, coarse_job, coarse_keys
-from .kmap import (
-    KernelMap, child_table, half_from_parent, map_from_half, map_from_rows, neighbour_table, search_half,
-    search_rows, strided_map,
-)
+from .backend import Grid, backend_for
+from .coords import CoordPacker
+from .kmap import KernelMap, child_table, half_from_parent, neighbour_table, search_half, strided_map
 
 # Submanifold 3x3x3 maps of grids with fewer sites are searched instead of read off the coarser grid.
 SEARCH_BELOW = 512
+
+
+def voxelize(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Quantize points [N, C] (C >= 3: x, y, z, then any features) to voxels of `voxel_size` metres.
+
+    Returns ``(coords, feats, inverse)``: coords int32 [M, 3] = unique floor(xyz / voxel_size) in
+    lexicographic order, feats [M, C] the mean of each voxel's points, and inverse int64 [N] the
+    voxel row of every point. N = 0 gives M = 0. Non-finite points raise ValueError.
+    """
+    if not isinstance(points, torch.Tensor) or points.dim() != 2 or points.shape[1] < 3:
+        raise ValueError(f"points must be a tensor [N, C>=3], got {getattr(points, 'shape', type(points))}")
+    if not points.is_floating_point():
+        raise ValueError(f"points must be floating point, got {points.dtype}")
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    n, c = points.shape
+    if n == 0:
+        empty = torch.zeros(0, dtype=torch.int64, device=points.device)
+        return torch.zeros(0, 3, dtype=torch.int32, device=points.device), points.new_zeros(0, c), empty
+    return backend_for(points).voxelize(points, voxel_size)
 
 
 class MapCache:
     """Coordinates and kernel maps of one network pass, shared by every tensor derived from the input.
 
     Keyed by tensor stride (and kernel size, dilation), so all convs of a level reuse one map and
-    an inverse conv reuses the map of the downsampling conv it undoes.
+    an inverse conv reuses the map of the downsampling conv it undoes. Each map is built by the
+    backend of the grid's coords (backend.backend_for).
     """
 
     def __init__(self):
@@ -33,17 +52,14 @@ class MapCache:
     def set_coords(self, stride: int, coords: torch.Tensor) -> None:
         self._store.setdefault(("coords", stride), coords)
 
-    def _keys(self, stride: int) -> tuple[CoordPacker, torch.Tensor, torch.Tensor | None]:
+    def keys(self, stride: int) -> tuple[CoordPacker, torch.Tensor, torch.Tensor | None]:
         """Packer, sorted keys and the sorting permutation (None when coords are already sorted)."""
         entry = self._store.get(("keys", stride))
         if entry is None:
             coords = self.coords(stride)
-            packer = CoordPacker.of(coords)
-            if native.available(coords):
-                keys, ascending = native.pack_keys(coords, packer.lo, packer.place, packer.dtype)
-            else:
-                keys = packer.pack(coords)
-                ascending = keys.numel() <= 1 or bool((keys[1:] > keys[:-1]).all())
+            backend = backend_for(coords)
+            packer = backend.packer(coords)
+            keys, ascending = backend.pack_keys(coords, packer)
             order = None
             if not ascending:
                 keys, order = torch.sort(keys)
@@ -57,32 +73,21 @@ class MapCache:
         key = ("subm", stride, kernel_size, dilation)
         kmap = self._store.get(key)
         if kmap is None:
-            packer, keys, order = self._keys(stride)
-            if native.available(keys) and order is None:  # row lists by one merge walk per kernel column
-                # with a 3x3x3 map the stride-2 grid too (the torch path reads the map off it; a
-                # stride-2 conv needs it), coarsened on one thread while the others walk
-                job = None
-                if (kernel_size, dilation) == (3, 1) and ("parent", stride, 2) not in self._store:
-                    job = coarse_job(self.coords(stride), packer, 2)
-                kmap = map_from_rows(search_rows(keys, packer, kernel_size, dilation, job), kernel_size)
-                if job is not None:
-                    self._coarse(stride, 2, job)
-            else:
-                kmap = map_from_half(self._half(stride, kernel_size, dilation), kernel_size)
+            kmap = backend_for(self.coords(stride)).submanifold(self, stride, kernel_size, dilation)
             self._store[key] = kmap
         return kmap
 
-    def _half(self, stride: int, kernel_size: int, dilation: int) -> torch.Tensor:
+    def half(self, stride: int, kernel_size: int, dilation: int) -> torch.Tensor:
         """Half table of a submanifold map in the tensor's rows (kmap.search_half); cached.
 
-        The torch path (natively, submanifold maps of sorted sites come from search_rows): a
+        The torch path (the native one walks sorted sites into row lists: backend.Native): a
         3x3x3 map of a grid with at least SEARCH_BELOW sites is read off the stride-2 grid's
         neighbour table (kmap.half_from_parent), built the same way in turn; smaller grids, and
         those whose stride-2 grid is no smaller, are searched."""
         key = ("half", stride, kernel_size, dilation)
         half = self._store.get(key)
         if half is None:
-            packer, keys, order = self._keys(stride)
+            packer, keys, order = self.keys(stride)
             n = keys.numel()
             # the coarse grid must be smaller, or the recursion would not end
             if (kernel_size, dilation) == (3, 1) and n >= SEARCH_BELOW and self._coarsens(stride):
@@ -101,29 +106,38 @@ class MapCache:
         key = ("table", stride)
         table = self._store.get(key)
         if table is None:
-            table = neighbour_table(self._half(stride, 3, 1))
+            table = neighbour_table(self.half(stride, 3, 1))
             self._store[key] = table
         return table
 
-    def _coarse(self, stride: int, factor: int, job: "native.Coarsening | None" = None
-                ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+    def has_coarse(self, stride: int, factor: int) -> bool:
+        """Whether the stride * factor grid over this one is built (coarse)."""
+        return ("parent", stride, factor) in self._store
+
+    def coarse(self, stride: int, factor: int
+               ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
         """The coarse row of every site on the stride * factor grid, whose coords and keys this
         stores, its place in its block (coords.block_codes), and the native path's row lists of
-        the strided conv with kernel = stride (else None); cached. `job`: the grid's coarsening
-        (coords.coarse_job), already run."""
-        key = ("parent", stride, factor)
-        entry = self._store.get(key)
+        the strided conv with kernel = stride (else None); cached."""
+        entry = self._store.get(("parent", stride, factor))
         if entry is None:
-            packer, _, _ = self._keys(stride)
-            coarse_packer, keys, coarse, parent, codes, lists = coarse_keys(self.coords(stride), packer, factor, job)
-            self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
-            self.set_coords(stride * factor, coarse)
-            entry = self._store[key] = (parent, codes, lists)
+            packer, _, _ = self.keys(stride)
+            coords = self.coords(stride)
+            entry = self.add_coarse(stride, factor, backend_for(coords).coarsen(coords, packer, factor))
+        return entry
+
+    def add_coarse(self, stride: int, factor: int, grid: Grid
+                   ) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor] | None]:
+        """Stores the stride * factor grid over this one (Backend.coarsen); returns what coarse does."""
+        coarse_packer, keys, coarse, parent, codes, lists = grid
+        self._store.setdefault(("keys", stride * factor), (coarse_packer, keys, None))
+        self.set_coords(stride * factor, coarse)
+        entry = self._store[("parent", stride, factor)] = (parent, codes, lists)
         return entry
 
     def _coarsens(self, stride: int) -> bool:
         """Whether the stride-2 grid has fewer sites (so a recursion over coarser grids ends)."""
-        self._coarse(stride, 2)
+        self.coarse(stride, 2)
         return len(self.coords(2 * stride)) < len(self.coords(stride))
 
     def _children(self, stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -131,7 +145,7 @@ class MapCache:
         key = ("children", stride)
         entry = self._store.get(key)
         if entry is None:
-            parent, codes, _ = self._coarse(stride, 2)
+            parent, codes, _ = self.coarse(stride, 2)
             parent = parent.to(torch.int32)
             entry = (codes, parent, child_table(codes, parent, len(self.coords(2 * stride))))
             self._store[key] = entry
@@ -142,10 +156,10 @@ class MapCache:
         key = ("down", stride, kernel_size, factor)
         entry = self._store.get(key)
         if entry is None:
-            parent, codes, lists = self._coarse(stride, factor)
-            packer, keys, _ = self._keys(stride * factor)
+            parent, codes, lists = self.coarse(stride, factor)
+            packer, keys, _ = self.keys(stride * factor)
             fine = self.coords(stride)
-            kmap = strided_map(fine, keys, packer, parent, codes, kernel_size, factor, lists)
+            kmap = strided_map(fine, keys, packer, parent, codes, kernel_size, factor, lists, backend_for(fine))
             entry = (self.coords(stride * factor), kmap)
             self._store[key] = entry
         return entry

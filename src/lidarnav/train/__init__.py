@@ -1,1 +1,2 @@
-"""lidarnav.train: presets, the trainer (`lidarnav train`) and data-parallel training."""
+"""lidarnav.train: presets, which frames an epoch reads, the trainer (`lidarnav train`), its validation
+on corrupted scans, heap trimming, and data-parallel training."""

@@ -5,7 +5,7 @@ Start with torchrun, which sets RANK, WORLD_SIZE and LOCAL_RANK:
     torchrun --nproc-per-node 8 -m lidarnav.cli train --config paper --data CACHE --val VAL --out RUN
     torchrun --nnodes 4 --nproc-per-node 8 --rdzv-backend c10d --rdzv-endpoint HOST:29500 -m lidarnav.cli train ...
 
-Each process reads its share of every epoch's samples (trainer.FrameSampler) and DDP averages the
+Each process reads its share of every epoch's samples (sampling.FrameSampler) and DDP averages the
 gradients. BatchNorm statistics are summed over all processes (`sync_batchnorm`): with a per-GPU
 batch of a few scans the map encoder's BatchNorm2d would otherwise see only those few images,
 and synced statistics make the update the one a single process would take on the whole batch.

@@ -2,11 +2,11 @@
 
     lidarnav train --config cpu --data TRAIN_CACHE... --val VAL_CACHE... --out RUN [--set lr=1e-3 ...]
 
-Each epoch draws its frames and their order (FrameSampler, seeded by (seed, epoch)) and new augmentations
-(SampleCache seeded by (seed, epoch, index)); afterwards the policy is validated on held-out
+Each epoch draws its frames and their order (sampling.FrameSampler, seeded by (seed, epoch)) and new
+augmentations (SampleCache seeded by (seed, epoch, index)); afterwards the policy is validated on held-out
 drives: MAE per lookahead, loss, NIG NLL, and how well the variance flags corrupted scans (AUROC
 of the mean epistemic variance on a corrupted copy of every validation frame against the clean
-frames, per failure kind and over all). RUN holds:
+frames, per failure kind and over all: `train.validation`). RUN holds:
 
     last.pt        the whole state (weights, optimizer, epoch, history), rewritten each epoch;
                    a rerun with the same --out resumes from it and ends with the same weights
@@ -23,10 +23,6 @@ All files are written atomically. Both checkpoints read back with `lidarnav.mode
 from __future__ import annotations
 
 import argparse
-import ctypes
-import ctypes.util
-import functools
-import gc
 import json
 import math
 import os
@@ -37,13 +33,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, Sampler, Subset
+from torch.utils.data import DataLoader, Dataset, Subset
 from tqdm import tqdm
 
 from lidarnav.data.augment import AugmentConfig
-from lidarnav.data.dataset import MANEUVERS, PrepareConfig, SampleCache, collate
-from lidarnav.data.faults import ScanFaultConfig, corrupt_scan
-from lidarnav.data.points import prepare_points
+from lidarnav.data.cache import collate
+from lidarnav.data.prepare import PrepareConfig
 from lidarnav.files import write_json
 from lidarnav.models.checkpoint import code_version, policy_record, read_checkpoint, save_checkpoint
 from lidarnav.models.evidential import epistemic_var, hybrid_loss, nig_nll
@@ -51,6 +46,9 @@ from lidarnav.models.heads import PolicyOutput
 from lidarnav.models.policy import Policy, PolicyConfig
 from lidarnav.train import distributed
 from lidarnav.train.config import PRESETS, TrainConfig, load_config, preset_notes
+from lidarnav.train.memory import TRIM_EVERY, release_freed_memory
+from lidarnav.train.sampling import open_samples
+from lidarnav.train.validation import CorruptedScans, auroc
 
 RESUME_FILE = "last.pt"
 BEST_FILE = "best.pt"
@@ -66,156 +64,7 @@ def _run_settings(config: TrainConfig) -> dict:
     return {k: v for k, v in config.to_dict().items() if k not in _MACHINERY}
 
 
-# Every batch's sparse tensors have other sizes, and glibc's malloc keeps the freed blocks of one
-# step in pieces the next cannot reuse: a CPU run's heap grew by about 30 MB a batch, to 8 GB.
-# And each backward pairs a kernel map with its transpose, which refer to each other (sparse.kmap:
-# each builds its views lazily from the other's), a cycle only Python's cyclic collector frees;
-# holding large tensors in few Python objects, such cycles seldom trigger it, and over an epoch
-# of the 40-drive caches the heap still grew to 8-10 GB. Collecting them and handing the free
-# blocks back every 10 steps holds it flat within the noise of the step time (every step: 30 %
-# slower; benchmarks/train.py --memory). The weights are the same to the bit.
-TRIM_EVERY = 10
-
-
-@functools.cache
-def _malloc_trim():
-    """glibc's malloc_trim, or None where the C library has none (macOS, musl)."""
-    try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-    except (OSError, AttributeError):
-        return None
-
-
-def release_freed_memory() -> None:
-    """Free what only reference cycles keep (gc.collect) and return the heap's free blocks to the
-    system (glibc; elsewhere the collection only)."""
-    gc.collect()
-    trim = _malloc_trim()
-    if trim is not None:
-        trim(0)
-
-
 # ---------------------------------------------------------------------------- pieces
-
-
-def open_samples(paths: Sequence[str | os.PathLike], config: TrainConfig, augment: AugmentConfig | None,
-                 limit: int = 0, turn_share: float = 0.0, rank: int = 0,
-                 world_size: int = 1) -> tuple[Dataset, list[SampleCache], PrepareConfig, FrameSampler]:
-    """The samples of caches `paths` (training's maneuvers only) and process `rank`'s sampler of
-    `limit` > 0 of them an epoch (all with 0); with `turn_share`, that share of them turn frames.
-
-    All caches must have been prepared alike, at the config's voxel size.
-    """
-    if not paths:
-        raise ValueError("no sample caches given")
-    # one seed stream per cache, so that equal indices of two caches draw different augmentations
-    caches = [SampleCache(p, augment=augment, seed=config.seed * 1000 + j, maneuvers=config.train_maneuvers)
-              for j, p in enumerate(paths)]
-    prepare = caches[0].config
-    for cache in caches[1:]:
-        if cache.config != prepare:
-            raise ValueError(f"{cache.root} was prepared with other settings than {caches[0].root}")
-    if not math.isclose(prepare.voxel_size, config.voxel_size):
-        raise ValueError(f"the caches hold {prepare.voxel_size} m voxels but the config asks for {config.voxel_size} m: "
-                         f"prepare with --voxel-size {config.voxel_size} or --set voxel_size={prepare.voxel_size}")
-    data: Dataset = caches[0] if len(caches) == 1 else ConcatDataset(caches)
-    if len(data) == 0:
-        raise ValueError(f"no samples of maneuvers {config.train_maneuvers} in {[str(p) for p in paths]}")
-    if turn_share:
-        turns = np.concatenate([c.maneuver_codes for c in caches]) == MANEUVERS.index("turn")
-        groups = [np.flatnonzero(turns), np.flatnonzero(~turns)]
-        counts = [min(round(turn_share * limit), len(groups[0])), 0]
-        counts[1] = min(limit - counts[0], len(groups[1]))
-    else:
-        groups, counts = [np.arange(len(data))], [limit if 0 < limit < len(data) else len(data)]
-    return data, caches, prepare, FrameSampler(groups, counts, config.seed, config.resample, rank, world_size)
-
-
-def _evenly(n: int, k: int, phase: float = 0.0) -> np.ndarray:
-    """k of the positions 0 .. n - 1, evenly spaced from the first to the last (all when k >= n);
-    phase in [0, 1) moves them that share of a spacing on, the last wrapping round to the front."""
-    if k >= n:
-        return np.arange(n)
-    if k <= 0:
-        return np.zeros(0, np.int64)
-    spacing = (n - 1) / max(k - 1, 1)
-    return np.unique((np.linspace(0, n - 1, k) + phase * spacing).round().astype(np.int64) % n)
-
-
-class FrameSampler(Sampler[int]):
-    """This process's share of an epoch's frames, in a new order each epoch.
-
-    `groups` are index arrays into the dataset (turn frames and the others, or all frames) and
-    `counts` how many of each an epoch takes, evenly spaced over the group. With `resample` the
-    spacing starts at a phase that moves on each epoch (golden-ratio steps), so successive epochs
-    read different frames and many epochs read them all; without, every epoch reads the same
-    frames. The order is shuffled by (seed, epoch); process `rank` of `world_size` takes every
-    world_size-th frame from its rank (the remainder of a split is dropped).
-    """
-
-    GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
-
-    def __init__(self, groups: Sequence[np.ndarray], counts: Sequence[int], seed: int = 0, resample: bool = True,
-                 rank: int = 0, world_size: int = 1) -> None:
-        self.groups, self.counts = [np.asarray(g, dtype=np.int64) for g in groups], list(counts)
-        self.seed, self.resample, self.rank, self.world_size = seed, resample, rank, world_size
-        self.epoch = 0
-
-    def frames(self, epoch: int) -> np.ndarray:
-        """The dataset indices epoch `epoch` reads, sorted."""
-        phase = (epoch * self.GOLDEN) % 1.0 if self.resample else 0.0
-        return np.sort(np.concatenate([g[_evenly(len(g), k, phase)] for g, k in zip(self.groups, self.counts)]))
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return sum(self.counts) // self.world_size
-
-    def __iter__(self):
-        frames = self.frames(self.epoch)
-        order = torch.randperm(len(frames), generator=torch.Generator().manual_seed(self.seed + self.epoch)).numpy()
-        return iter(frames[order][self.rank:len(self) * self.world_size:self.world_size].tolist())
-
-
-class CorruptedScans(Dataset):
-    """Each sample of `base` with its scan corrupted by failure kinds[i % len(kinds)].
-
-    The cached voxels (mean point x y z reflectance) stand in for the points; the corrupted
-    scan is prepared as the runtime prepares one (range filter, voxels). Draws are seeded by
-    (seed, i), so every validation sees the same corrupted set.
-    """
-
-    def __init__(self, base: Dataset, kinds: Sequence[str], prepare: PrepareConfig, seed: int = 0,
-                 faults: ScanFaultConfig = ScanFaultConfig()) -> None:
-        if not kinds:
-            raise ValueError("no failure kinds to inject")
-        self.base, self.kinds, self.prepare, self.seed, self.faults = base, tuple(kinds), prepare, seed, faults
-
-    def __len__(self) -> int:
-        return len(self.base)
-
-    def kind(self, i: int) -> str:
-        return self.kinds[i % len(self.kinds)]
-
-    def __getitem__(self, i: int) -> dict:
-        sample = dict(self.base[i])
-        scan = corrupt_scan(sample["feats"].numpy(), self.kind(i), np.random.default_rng([self.seed, i]), self.faults)
-        sample["coords"], sample["feats"] = prepare_points(scan, self.prepare.voxel_size, self.prepare.min_range)
-        return sample
-
-
-def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
-    """Area under the ROC curve of scores: P(positive > negative) + P(tie) / 2 (Mann-Whitney U)."""
-    positive, negative = np.asarray(positive, np.float64).ravel(), np.asarray(negative, np.float64).ravel()
-    if len(positive) == 0 or len(negative) == 0:
-        raise ValueError("AUROC needs at least one positive and one negative score")
-    if not (np.isfinite(positive).all() and np.isfinite(negative).all()):
-        raise ValueError("AUROC scores must be finite")
-    _, inverse, counts = np.unique(np.concatenate([positive, negative]), return_inverse=True, return_counts=True)
-    mid_rank = np.cumsum(counts) - (counts - 1) / 2.0  # 1-based average rank of each distinct score
-    u = mid_rank[inverse[: len(positive)]].sum() - len(positive) * (len(positive) + 1) / 2.0
-    return float(u / (len(positive) * len(negative)))
 
 
 def policy_loss(out: PolicyOutput, y: torch.Tensor, config: TrainConfig) -> torch.Tensor:

@@ -7,25 +7,22 @@ operating point) and the median over a second set of scans. Then the paper's eff
   kernel ablation   the Fast-LiDARNet on our engine against a naive engine (below);
   design ablation   the MinkowskiNet-style network against the Fast-LiDARNet, same engine.
 
-MACs: the sparse convs' are read off their kernel maps (`sparse.count_macs`: pairs x Cin x Cout);
-the dense layers' (Linear, Conv2d, PointNet's per-point transforms) are counted from the shapes
-they run on, by forward hooks.
+MACs: the sparse convs' are read off their kernel maps (pairs x Cin x Cout); the dense layers'
+(Linear, Conv2d, PointNet's per-point transforms) are counted from the shapes they run on
+(eval.macs).
 
-The naive engine is the kernel ablation's baseline and nothing else: kernel maps from a Python
-dict over site tuples, queried offset by offset for every site (the CPU hash map of
-MinkowskiEngine 0.4), and convs as one gather, matmul and index_add per offset. A test checks that
-it computes what our engine computes.
+The naive engine (sparse.reference): kernel maps from a Python dict over site tuples, queried
+offset by offset for every site (the CPU hash map of MinkowskiEngine 0.4), and convs as one
+gather, matmul and index_add per offset. A test checks that it computes what our engine computes.
 """
 
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import platform
 import statistics
 import time
-import weakref
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -37,145 +34,16 @@ from tqdm import tqdm
 from lidarnav import sparse
 from lidarnav.data.drive import read_scan
 from lidarnav.data.points import MIN_RANGE, VOXEL_SIZE, prepare_points
+from lidarnav.eval.macs import count_macs, count_parameters
 from lidarnav.files import write_json
 from lidarnav.models import Policy, PolicyConfig
-from lidarnav.models.pointnet import PointTransform
+from lidarnav.sparse.reference import naive_engine
 
 DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data"
 HEADLINE_SCAN = DATA / "kitti_dense_scan" / "000000.bin"
 SECOND_SCANS = DATA / "kitti_raw_scans" / "velodyne_points" / "data"
 TARGET_FPS = 25.0  # Fast-LiDARNet on 2 CPU cores
 MAP_SIZE = 64  # px of the route image fed to "+map" models (the cache's default)
-
-
-# ---- counting ------------------------------------------------------------------------------------
-
-
-def count_parameters(module: nn.Module) -> int:
-    """Trainable parameters."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
-def count_macs(model: nn.Module, *inputs) -> dict[str, int]:
-    """Multiply-accumulates of one forward of `model(*inputs)`: sparse convs (from their kernel
-    maps), dense layers (from the shapes they ran on), and the total."""
-    dense = [0]
-
-    def hook(module, args, out):
-        if isinstance(module, nn.Linear):
-            dense[0] += out.numel() // module.out_features * module.in_features * module.out_features
-        elif isinstance(module, nn.Conv2d):
-            kh, kw = module.kernel_size
-            dense[0] += out.numel() * module.in_channels // module.groups * kh * kw
-        elif isinstance(module, PointTransform):
-            feats, _, mats = args
-            dense[0] += feats.shape[0] * mats.shape[1] * mats.shape[2]
-
-    handles = [m.register_forward_hook(hook) for m in model.modules()
-               if isinstance(m, (nn.Linear, nn.Conv2d, PointTransform))]
-    try:
-        with torch.no_grad(), sparse.count_macs() as layers:
-            model(*inputs)
-    finally:
-        for h in handles:
-            h.remove()
-    conv = sum(layer["macs"] for layer in layers)
-    return {"sparse": conv, "dense": dense[0], "total": conv + dense[0]}
-
-
-# ---- the naive engine (kernel ablation baseline) --------------------------------------------------
-
-Pairs = list[tuple[torch.Tensor, torch.Tensor]]  # per offset: (input rows, output rows)
-
-
-def _table(coords: torch.Tensor) -> tuple[list[tuple[int, ...]], dict[tuple[int, ...], int]]:
-    sites = [tuple(c) for c in coords.tolist()]
-    return sites, {s: i for i, s in enumerate(sites)}
-
-
-def _pairs(queries: list[tuple[int, ...]], table: dict, offsets, scale: int, device) -> Pairs:
-    """For each offset o and each query site p (row j), the input row of scale * p + o if present."""
-    out = []
-    for dx, dy, dz in offsets:
-        ins, outs = [], []
-        for j, (b, x, y, z) in enumerate(queries):
-            i = table.get((b, scale * x + dx, scale * y + dy, scale * z + dz))
-            if i is not None:
-                ins.append(i)
-                outs.append(j)
-        out.append((torch.tensor(ins, dtype=torch.int64, device=device),
-                    torch.tensor(outs, dtype=torch.int64, device=device)))
-    return out
-
-
-def naive_submanifold_pairs(coords: torch.Tensor, kernel_size: int, dilation: int = 1) -> Pairs:
-    """Pairs of a submanifold conv over coords [N, 4]: output p reads input p + o_i."""
-    sites, table = _table(coords)
-    return _pairs(sites, table, sparse.kernel_offsets(kernel_size, dilation), 1, coords.device)
-
-
-def naive_strided_pairs(coords: torch.Tensor, kernel_size: int, stride: int) -> tuple[torch.Tensor, Pairs]:
-    """Output sites (unique floor(coords / stride) per item) and the pairs of output p reading
-    input stride * p + o_i."""
-    sites, table = _table(coords)
-    coarse = sorted({(b, x // stride, y // stride, z // stride) for b, x, y, z in sites})
-    out = torch.tensor(coarse, dtype=torch.int32, device=coords.device).reshape(-1, 4)
-    return out, _pairs(coarse, table, sparse.kernel_offsets(kernel_size), stride, coords.device)
-
-
-class NaiveConv(nn.Module):
-    """A SubMConv3d or SparseConv3d run by the naive engine, sharing the original's weights.
-
-    Maps live in `store`, shared by all naive convs of a model and keyed by the input's MapCache
-    (as our engine caches them), so the convs of one level share one map per pass and a rerun on
-    the same tensor reuses them.
-    """
-
-    def __init__(self, conv: sparse.SubMConv3d | sparse.SparseConv3d, store: weakref.WeakKeyDictionary):
-        super().__init__()
-        self.conv = conv
-        self._maps = store
-
-    def _cached(self, x: sparse.SparseTensor, build: Callable):
-        key = (type(self.conv).__name__, x.stride, self.conv.kernel_size,
-               getattr(self.conv, "dilation", None), getattr(self.conv, "stride", None))
-        store = self._maps.setdefault(x.maps, {})
-        if key not in store:
-            store[key] = build()
-        return store[key]
-
-    def forward(self, x: sparse.SparseTensor) -> sparse.SparseTensor:
-        conv = self.conv
-        if isinstance(conv, sparse.SubMConv3d):
-            coords = x.coords
-            pairs = self._cached(x, lambda: naive_submanifold_pairs(x.coords, conv.kernel_size, conv.dilation))
-            stride = x.stride
-        else:
-            coords, pairs = self._cached(x, lambda: naive_strided_pairs(x.coords, conv.kernel_size, conv.stride))
-            stride = x.stride * conv.stride
-        out = x.feats.new_zeros(coords.shape[0], conv.out_channels)
-        for (ins, outs), w in zip(pairs, conv.weight):
-            if ins.numel():
-                out = out.index_add(0, outs, x.feats[ins] @ w)
-        if conv.bias is not None:
-            out = out + conv.bias
-        return sparse.SparseTensor(out, coords, stride, x.batch_size, x.maps)
-
-
-def naive_engine(model: nn.Module) -> nn.Module:
-    """A copy of `model` whose sparse convs run on the naive engine (same weights and outputs).
-
-    Submanifold and strided convs only: the inverse conv is not part of the networks ablated.
-    """
-    model = copy.deepcopy(model)
-    convs = [(name, m) for name, m in model.named_modules() if isinstance(m, (sparse.SubMConv3d, sparse.SparseConv3d))]
-    if any(isinstance(m, sparse.SparseInverseConv3d) for m in model.modules()):
-        raise ValueError("the naive engine has no inverse conv")
-    store: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-    for name, conv in convs:
-        parent_name, _, attr = name.rpartition(".")
-        setattr(model.get_submodule(parent_name) if parent_name else model, attr, NaiveConv(conv, store))
-    return model
 
 
 # ---- timing --------------------------------------------------------------------------------------
