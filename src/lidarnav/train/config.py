@@ -199,7 +199,7 @@ PRESETS: dict[str, tuple[TrainConfig, dict[str, str]]] = {
 }
 _CPU_CHANGES = {
     "voxel_size": (0.4, "0.4 m voxels: a batch costs under half the time of 0.2 m on two cores, and "
-                        "lane keeping accuracy stays close (design notes); prepare the cache with --voxel-size 0.4"),
+                        "lane keeping accuracy stays close (docs/deviations.md); prepare the cache with --voxel-size 0.4"),
     "batch_size": (16, "a batch of 64 takes several seconds on two cores; 16 gives four times the steps"),
     "lr": (1e-3, "a smaller batch has noisier gradients: the peak lr is lowered with it"),
     "epochs": (12, "with max_samples about 29k scans: some 35 min at the 15 scans/s of one core, under 2 h when shared"),
