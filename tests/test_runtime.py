@@ -201,14 +201,57 @@ def test_route_points_given_to_a_policy_that_reads_them(tmp_path):
         Runtime(policy, prepare=PREP)
 
 
-def test_bad_input_and_mismatched_lookaheads():
-    rt = Runtime(StandIn(), prepare=PREP)
-    with pytest.raises(ValueError, match="scan"):
-        rt.step(np.zeros((10, 3), np.float32), Odometry(0.0, 1.0, 0.0))
-    with pytest.raises(ValueError, match="non-finite"):
-        rt.step(np.zeros((0, 4), np.float32), Odometry(math.nan, 1.0, 0.0))
+def test_mismatched_lookaheads_are_refused_at_construction():
     with pytest.raises(ValueError, match="lookaheads"):
         Runtime(Policy(PolicyConfig(map=False, k=10)), prepare=PREP)
+
+
+def _twins(n_good=4):
+    """Two runtimes that saw the same good frames."""
+    rng = np.random.default_rng(5)
+    scans = [_scan(rng) for _ in range(n_good + 1)]
+    pair = [Runtime(StandIn(), prepare=PREP, lead_s=0.3) for _ in range(2)]
+    for rt in pair:
+        for i, scan in enumerate(scans[:-1]):
+            rt.step(scan, Odometry(0.1 * i, 10.0, 0.01))
+    return pair, scans[-1], 0.1 * n_good
+
+
+def test_corrupt_returns_are_dropped_and_counted():
+    (faulty, clean), scan, t = _twins()
+    bad = np.vstack([scan, [[1e6, 0.0, 0.0, 0.5], [np.nan, 1.0, 1.0, 0.5], [np.inf, 0.0, 0.0, 0.1],
+                            [0.0, 0.0, 3e38, 0.2]]]).astype(np.float32)
+    u = faulty.step(bad, Odometry(t, 10.0, 0.01))
+    assert u == clean.step(scan, Odometry(t, 10.0, 0.01))
+    assert faulty.last.points_dropped == 4 and "4 return(s)" in faulty.last.degraded[0]
+    assert clean.last.degraded == () and clean.last.points_dropped == 0
+
+
+def test_a_scan_of_the_wrong_shape_or_type_is_a_frame_without_lidar():
+    for bad in (np.zeros((10, 3), np.float32), np.zeros(7), "not a scan", [[1.0, 2.0], [3.0]]):
+        (faulty, clean), _, t = _twins()
+        u = faulty.step(bad, Odometry(t, 10.0, 0.01))
+        assert u == clean.step(np.zeros((0, 4), np.float32), Odometry(t, 10.0, 0.01))
+        assert faulty.last.voxels == 0 and "no LiDAR this frame" in faulty.last.degraded[0]
+    (faulty, clean), scan, t = _twins()  # float64 is converted, not refused
+    assert faulty.step(scan.astype(np.float64), Odometry(t, 10.0, 0.01)) == clean.step(scan, Odometry(t, 10.0, 0.01))
+    assert faulty.last.degraded == ()
+
+
+def test_missing_or_bad_odometry_gives_a_finite_command_and_says_why():
+    rng = np.random.default_rng(6)
+    (faulty, _), scan, t = _twins()
+    d = faulty.last.d
+    for odometry, said in ((Odometry(t, None, None), "speed not measured"), (Odometry(t + 0.1, math.nan, 0.01), "speed not finite"),
+                           (Odometry(t + 0.2, 10.0, math.inf), "yaw_rate not finite")):
+        assert math.isfinite(faulty.step(_scan(rng), odometry)) and said in " ".join(faulty.last.degraded)
+    assert faulty.last.d > d  # predicted on from the last good speed
+    d = faulty.last.d
+    for stamp in (t + 0.2, t - 5.0, math.nan):  # a repeated, a backward and a missing time
+        assert math.isfinite(faulty.step(_scan(rng), Odometry(stamp, 10.0, 0.01)))
+        assert "does not advance" in faulty.last.degraded[-1] and faulty.last.d == d
+    faulty.step(_scan(rng), Odometry(t + 0.3, 10.0, 0.01))
+    assert faulty.last.degraded == () and faulty.last.d == pytest.approx(d + 1.0, abs=0.05)
 
 
 def test_real_policy_and_checkpoint_round_trip(tmp_path):

@@ -121,5 +121,9 @@ class OdometryEKF:
             self._update(np.array([yaw_rate]), _H_GYRO, self.yaw_rate_var)
         if gps_xy is not None:
             self._update(np.asarray(gps_xy, dtype=float), _H_GPS, self.gps_var)
+        return self.estimate()
+
+    def estimate(self) -> OdometryEstimate:
+        """The filter's output as of its last step (t NaN before the first)."""
         x, y, yaw, v, w, _ = self.state
-        return OdometryEstimate(t, self.d, x, y, yaw, v, w)
+        return OdometryEstimate(math.nan if self.t is None else self.t, self.d, x, y, yaw, v, w)

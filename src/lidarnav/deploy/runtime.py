@@ -78,6 +78,29 @@ class StepInfo:
     latency_s: float
     repeated: bool = False
     fusion_age_m: float = 0.0
+    degraded: tuple[str, ...] = ()  # the inputs dropped or replaced this frame, and why (Runtime.step)
+    points_dropped: int = 0  # returns non-finite or beyond the LiDAR's range
+
+
+NO_RETURNS = np.zeros((0, 4), np.float32)
+HDL64E_MAX_RANGE_M = 120.0  # the sensor's maximum range (HDL-64E datasheet): a return beyond it is corrupt
+
+
+def clean_scan(scan, max_range: float = HDL64E_MAX_RANGE_M) -> tuple[np.ndarray, int, str | None]:
+    """A scan as the policy may read it: float32 [N, 4] (x y z reflectance), the rows that are
+    finite and within `max_range` m of the sensor; the number of rows dropped; and why the whole
+    scan was dropped (not numeric, not [N, >= 4]: a frame without LiDAR), else None."""
+    try:
+        points = np.asarray(scan, dtype=np.float32)
+    except (TypeError, ValueError):
+        return NO_RETURNS, 0, f"scan not numeric ({type(scan).__name__}): no LiDAR this frame"
+    if points.ndim != 2 or points.shape[1] < 4:
+        return NO_RETURNS, 0, f"scan of shape {points.shape}, not [N, >= 4]: no LiDAR this frame"
+    points = points[:, :4]
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge coordinate squares to inf: dropped
+        kept = np.isfinite(points).all(axis=1) & ((points[:, :3] ** 2).sum(axis=1) <= max_range ** 2)
+    dropped = int(len(points) - kept.sum())
+    return (points[kept] if dropped else points), dropped, None
 
 
 @dataclass
@@ -129,12 +152,14 @@ class Runtime:
     localise: draw the map at the LiDAR-localised position (True) or the GPS fix (False); default
     the cache's setting, as the policy was trained. fusion_window_s (not the paper's): fuse only
     the predictions of the last that many seconds (fusion.EvidentialFusion's window_s; None: all K).
+    max_range: the LiDAR's maximum range (m); returns beyond it are dropped as corrupt (`clean_scan`).
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
                  odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False,
-                 lead_s: float = 0.0, localise: bool | None = None, fusion_window_s: float | None = None) -> None:
+                 lead_s: float = 0.0, localise: bool | None = None, fusion_window_s: float | None = None,
+                 max_range: float = HDL64E_MAX_RANGE_M) -> None:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
@@ -147,6 +172,7 @@ class Runtime:
         self.show_route = show_route
         self.skip_repeated = skip_repeated
         self.lead_s = lead_s
+        self.max_range = max_range
         self.localise = prepare.localise if localise is None else localise
         self._last_scan: np.ndarray | None = None
         config = getattr(policy, "config", None)
@@ -196,7 +222,7 @@ class Runtime:
         position = None
         if gps is not None and all(math.isfinite(v) for v in (gps.lat, gps.lon)):
             position = route.fixes(gps.lat, gps.lon)[()]
-        if self._localiser is not None:
+        if self._localiser is not None and math.isfinite(odometry.t):  # no time yet: nothing to move by
             position = self._localiser.step(odometry.t, odometry.speed, heading, position, scan)
         progress = self._track.progress
         config = self.prepare.map
@@ -213,17 +239,42 @@ class Runtime:
         inputs = (torch.from_numpy(image)[None].to(torch.float32) / 255.0,)
         return inputs + ((torch.from_numpy(points)[None],) if self.uses_route else ()), progress
 
+    def _odometry(self, odometry: Odometry, degraded: list[str]):
+        """The EKF advanced by this frame's odometry: a speed or yaw rate that is missing or not
+        finite is left out (the filter predicts it from its motion model); a time that does not
+        advance past the last one, or is not finite, is rejected for the filter (the estimate
+        stays where it was). Each is said in `degraded`."""
+        measured = []
+        for name in ("speed", "yaw_rate"):
+            value = getattr(odometry, name)
+            ok = value is not None and math.isfinite(value)
+            if not ok:
+                degraded.append(f"{name} {'not measured' if value is None else 'not finite'}: predicted")
+            measured.append(float(value) if ok else None)
+        last = self.odometry.t
+        if not math.isfinite(odometry.t) or (last is not None and odometry.t <= last):
+            degraded.append(f"time {odometry.t} does not advance past {last}: odometry not used")
+            return self.odometry.estimate()
+        return self.odometry.step(odometry.t, *measured)
+
     @torch.no_grad()
     def step(self, scan: np.ndarray, odometry: Odometry, gps: GpsFix | None = None,
              route: RouteMapper | None = None) -> float:
         """The fused curvature command for this frame; details of the step in `self.last`.
 
         scan: [N, >=4] points (x y z reflectance) in the sensor frame, possibly empty (a blackout).
+        Bad sensor input degrades the step instead of stopping it, said in `self.last.degraded`:
+        returns that are not finite or lie beyond `max_range` are dropped, a scan that is not
+        [N, >= 4] numbers counts as a frame without LiDAR, and bad odometry is handled as
+        `_odometry` says.
         """
         start = time.perf_counter()
-        scan = np.asarray(scan, dtype=np.float32)
-        if scan.ndim != 2 or scan.shape[1] < 4:
-            raise ValueError(f"a scan is [N, 4] (x y z reflectance), got shape {scan.shape}")
+        degraded: list[str] = []
+        scan, dropped, lost = clean_scan(scan, self.max_range)
+        if lost:
+            degraded.append(lost)
+        elif dropped:
+            degraded.append(f"{dropped} return(s) not finite or beyond {self.max_range:g} m: dropped")
         repeated = (self.skip_repeated and len(scan) > 0 and self._last_scan is not None
                     and np.array_equal(scan, self._last_scan))
         if self.skip_repeated:
@@ -231,16 +282,19 @@ class Runtime:
         cfg = self.prepare
         coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
         lidar = sparse_collate([coords], [feats])
-        maps, progress = self._map(gps, route, scan, odometry) if self.uses_map else ((None,), None)
+        est = self._odometry(odometry, degraded)
+        speed = odometry.speed if odometry.speed is not None and math.isfinite(odometry.speed) else est.speed
+        checked = Odometry(est.t, speed, odometry.yaw_rate)  # what the map localiser may move by
+        maps, progress = self._map(gps, route, scan, checked) if self.uses_map else ((None,), None)
         x, nig = self.policy(lidar, *maps)
         x = x.reshape(-1).double().numpy()
         nig_np = None if nig is None else tuple(p.reshape(-1).double().numpy() for p in nig)
         if not np.isfinite(x).all():
             raise RuntimeError(f"the policy returned a non-finite control {x}")
-        est = self.odometry.step(odometry.t, odometry.speed, odometry.yaw_rate)
-        ahead = min(self.lead_s * max(odometry.speed, 0.0), (self.fusion.lookaheads - 1) * self.fusion.spacing)
-        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead, t=odometry.t)
+        ahead = min(self.lead_s * max(speed, 0.0), (self.fusion.lookaheads - 1) * self.fusion.spacing)
+        fused = self.fusion.update(est.d, x, nig_np, evidence=not repeated, ahead=ahead, t=est.t)
         variance = np.full_like(x, np.nan) if nig_np is None else self._variance(*nig_np[1:])
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
-                             fused.variance, fused.n, progress, time.perf_counter() - start, repeated, fused.age_m)
+                             fused.variance, fused.n, progress, time.perf_counter() - start, repeated, fused.age_m,
+                             tuple(degraded), dropped)
         return fused.control
