@@ -3,6 +3,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 import torch
 from torch import nn
 
@@ -334,3 +336,59 @@ def test_fusion_window_keeps_only_the_recent_predictions():
         preds.append(short.last.prediction)
     assert full.last.n == K and short.last.n == 2  # this frame's x_0 and the last frame's x_1
     assert u == pytest.approx((preds[-1][0] + preds[-2][1]) / 2)
+
+
+SCAN_FAULTS = st.sampled_from(["nan", "inf", "huge", "empty", "shape", "float64", "duplicated"])
+ODOMETRY_FAULTS = st.sampled_from(["no speed", "no yaw rate", "nan speed", "repeated time", "time back", "nan time"])
+
+
+def _faulty_scan(scan: np.ndarray, fault: str):
+    if fault == "nan":
+        return np.vstack([scan, [[np.nan, 0.0, 0.0, 0.5]]])
+    if fault == "inf":
+        return np.vstack([scan, [[0.0, -np.inf, 0.0, 0.5]]])
+    if fault == "huge":
+        return np.vstack([scan, [[1e6, 1e6, 0.0, 0.5]]]).astype(np.float32)
+    if fault == "empty":
+        return np.zeros((0, 4), np.float32)
+    if fault == "shape":
+        return scan[:, :3]
+    if fault == "float64":
+        return scan.astype(np.float64)
+    return np.vstack([scan, scan])
+
+
+def _faulty_odometry(t: float, last: float, fault: str) -> Odometry:
+    return {"no speed": Odometry(t, None, 0.01), "no yaw rate": Odometry(t, 10.0, None),
+            "nan speed": Odometry(t, math.nan, 0.01), "repeated time": Odometry(last, 10.0, 0.01),
+            "time back": Odometry(last - 1.0, 10.0, 0.01), "nan time": Odometry(math.nan, 10.0, 0.01)}[fault]
+
+
+@settings(max_examples=60, deadline=None)
+@given(faults=st.lists(st.tuples(st.one_of(st.none(), SCAN_FAULTS), st.one_of(st.none(), ODOMETRY_FAULTS)),
+                       min_size=1, max_size=12),
+       fusion=st.sampled_from(["none", "uniform", "evidential"]))
+def test_any_sequence_of_sensor_faults_gives_finite_commands_and_is_forgotten(faults, fusion):
+    rng = np.random.default_rng(len(faults))
+    faulty, clean = (Runtime(StandIn(), fusion, prepare=PREP) for _ in range(2))
+    t, accepted = 0.0, None  # the last time the odometry took
+    for scan_fault, odometry_fault in faults:
+        scan = _scan(rng, 500)
+        seen = scan if scan_fault is None else _faulty_scan(scan, scan_fault)
+        if accepted is None and odometry_fault in ("repeated time", "time back"):
+            odometry_fault = None  # no time before it to repeat or go back from
+        odometry = (Odometry(t, 10.0, 0.01) if odometry_fault is None
+                    else _faulty_odometry(t, t if accepted is None else accepted, odometry_fault))
+        assert math.isfinite(faulty.step(seen, odometry))
+        harmless = scan_fault in (None, "float64", "duplicated", "empty") and odometry_fault is None  # a blackout is no bad input
+        assert bool(faulty.last.degraded) != harmless
+        if odometry_fault not in ("repeated time", "time back", "nan time"):
+            accepted = t
+        t += 0.1
+    for _ in range(3):  # good frames again: the instantaneous command is the clean runtime's at once
+        scan = _scan(rng, 500)
+        u = faulty.step(scan, Odometry(t, 10.0, 0.01))
+        assert math.isfinite(u) and faulty.last.degraded == ()
+        if fusion == "none":
+            assert u == clean.step(scan, Odometry(t, 10.0, 0.01))
+        t += 0.1
