@@ -83,10 +83,13 @@ class StepInfo:
 
 
 NO_RETURNS = np.zeros((0, 4), np.float32)
-HDL64E_MAX_RANGE_M = 120.0  # the sensor's maximum range (HDL-64E datasheet): a return beyond it is corrupt
+# The HDL-64E ranges to 120 m (datasheet); its returns near that range scatter a few centimetres
+# beyond it (range noise), so the cut lies well past it: no genuine return is dropped and a clean
+# scan is read bit for bit as before, while a corrupt one (a point 1,000 km out) is.
+CORRUPT_RANGE_M = 200.0
 
 
-def clean_scan(scan, max_range: float = HDL64E_MAX_RANGE_M) -> tuple[np.ndarray, int, str | None]:
+def clean_scan(scan, max_range: float = CORRUPT_RANGE_M) -> tuple[np.ndarray, int, str | None]:
     """A scan as the policy may read it: float32 [N, 4] (x y z reflectance), the rows that are
     finite and within `max_range` m of the sensor; the number of rows dropped; and why the whole
     scan was dropped (not numeric, not [N, >= 4]: a frame without LiDAR), else None."""
@@ -152,14 +155,15 @@ class Runtime:
     localise: draw the map at the LiDAR-localised position (True) or the GPS fix (False); default
     the cache's setting, as the policy was trained. fusion_window_s (not the paper's): fuse only
     the predictions of the last that many seconds (fusion.EvidentialFusion's window_s; None: all K).
-    max_range: the LiDAR's maximum range (m); returns beyond it are dropped as corrupt (`clean_scan`).
+    max_range: returns farther than this (m) are dropped as corrupt (`clean_scan`; default past the
+    HDL-64E's 120 m by more than its range noise).
     """
 
     def __init__(self, policy: torch.nn.Module | str | os.PathLike, fusion: FusionMode = "evidential",
                  prepare: PrepareConfig | None = None, variance: VarianceKind = "epistemic",
                  odometry: OdometryEKF | None = None, show_route: bool = True, skip_repeated: bool = False,
                  lead_s: float = 0.0, localise: bool | None = None, fusion_window_s: float | None = None,
-                 max_range: float = HDL64E_MAX_RANGE_M) -> None:
+                 max_range: float = CORRUPT_RANGE_M) -> None:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
