@@ -244,7 +244,8 @@ class Runtime:
         return inputs + ((torch.from_numpy(points)[None],) if self.uses_route else ()), progress
 
     def _odometry(self, odometry: Odometry, degraded: list[str]):
-        """The EKF advanced by this frame's odometry: a speed or yaw rate that is missing or not
+        """The EKF advanced by this frame's odometry, and the wheel speed it took (None where it
+        took none): a speed or yaw rate that is missing or not
         finite is left out (the filter predicts it from its motion model); a time that does not
         advance past the last one, or is not finite, is rejected for the filter (the estimate
         stays where it was). Each is said in `degraded`."""
@@ -258,8 +259,8 @@ class Runtime:
         last = self.odometry.t
         if not math.isfinite(odometry.t) or (last is not None and odometry.t <= last):
             degraded.append(f"time {odometry.t} does not advance past {last}: odometry not used")
-            return self.odometry.estimate()
-        return self.odometry.step(odometry.t, *measured)
+            return self.odometry.estimate(), measured[0]
+        return self.odometry.step(odometry.t, *measured), measured[0]
 
     @torch.no_grad()
     def step(self, scan: np.ndarray, odometry: Odometry, gps: GpsFix | None = None,
@@ -286,8 +287,8 @@ class Runtime:
         cfg = self.prepare
         coords, feats = prepare_points(scan[:, :4], cfg.voxel_size, cfg.min_range)
         lidar = sparse_collate([coords], [feats])
-        est = self._odometry(odometry, degraded)
-        speed = odometry.speed if odometry.speed is not None and math.isfinite(odometry.speed) else est.speed
+        est, speed = self._odometry(odometry, degraded)
+        speed = est.speed if speed is None else speed
         checked = Odometry(est.t, speed, odometry.yaw_rate)  # what the map localiser may move by
         maps, progress = self._map(gps, route, scan, checked) if self.uses_map else ((None,), None)
         x, nig = self.policy(lidar, *maps)
