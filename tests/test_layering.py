@@ -7,6 +7,7 @@ The rooms of the package stand in layers, bottom to top (`LAYERS`, the one table
     models, data       the policy's networks and checkpoints; drive logs to training samples
     train, deploy, sim training; the runtime that drives a car; the LiDAR driving simulator
     eval               closed-loop evaluation and its commands
+    recipe             recipes and `lidarnav reproduce`, which runs every stage's command
     command            cli.py, commands.py, __main__.py: the `lidarnav` command
 
 A module imports from its own room and from the rooms of lower layers only: never from a higher
@@ -31,6 +32,7 @@ LAYERS = (
     {"models": {"models"}, "data": {"data"}},
     {"train": {"train"}, "deploy": {"deploy"}, "sim": {"sim"}},
     {"eval": {"eval"}},
+    {"recipe": {"recipe"}},
     {"command": {"cli", "commands", "__main__"}},
 )
 

@@ -28,6 +28,7 @@ COMMANDS = [
     ("lidarnav.eval.probe", "add_probe"),
     ("lidarnav.train.trainer", "add_train"),
     ("lidarnav.models.average", "add_average"),
+    ("lidarnav.recipe.reproduce", "add_reproduce"),
 ]
 
 

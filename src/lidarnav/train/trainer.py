@@ -361,12 +361,15 @@ class Trainer:
                     for key, value in metrics.items():
                         if isinstance(value, float) and key.startswith("val_"):
                             writer.add_scalar(key.replace("val_", "val/", 1), value, self.step)
+                    tqdm.write(f"epoch {self.epoch}: {_shown(metrics)}")
                     if metrics["val_mae_mean"] < self.best_mae:
+                        before = "" if math.isinf(self.best_mae) else f" < {self.best_mae:.6f} before"
+                        tqdm.write(f"epoch {self.epoch} kept as {BEST_FILE}: the lowest validation MAE so far "
+                                   f"({metrics['val_mae_mean']:.6f}{before})")
                         self.best_mae = metrics["val_mae_mean"]
                         save_checkpoint(self._record(epoch=self.epoch, metrics=metrics), self.out / BEST_FILE)
                     self.save()
                     write_json(self.out / HISTORY_FILE, self.history)
-                    tqdm.write(f"epoch {self.epoch}: {_shown(metrics)}")
                 if ctx.world_size > 1:
                     torch.distributed.barrier()
             if self.swa is not None and self.epoch == cfg.epochs and ctx.is_main and not (self.out / SWA_FILE).exists():
