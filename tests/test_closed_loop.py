@@ -378,14 +378,11 @@ def test_a_policy_beside_the_expert_is_stepped_on_the_same_frames_and_leaves_the
 
 
 def test_drive_shadow_jobs_ride_a_checkpoint_beside_the_expert_and_time_its_turn_ins(town):
-    from pathlib import Path
-
     from lidarnav.eval import commands
 
-    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "nav_hybrid_fan.pt"
     tour = Scenario("intersections", "tour", str(town.osm), 0, LoopConfig(faults=None), distance_m=120.0)
     expert, = commands.drive_jobs([tour], [], [], expert=True)
-    shadow, = commands.drive_jobs([tour], [str(ckpt)], ["none"], expert=False, lead_s=0.3, shadow=True)
+    shadow, = commands.drive_jobs([tour], ["nav"], ["none"], expert=False, lead_s=0.3, shadow=True)
     assert shadow.key(THIN).endswith("| lead 0.3 s | shadow")
     driver = commands._Driver(town.osm.parent, THIN)
     (alone, *_), (beside, *_) = driver.run(replace(expert, leg=0)), driver.run(replace(shadow, leg=0))

@@ -14,7 +14,6 @@ from lidarnav.sim import splits, town  # noqa: E402
 from lidarnav.sim.town import TEST_LAYOUTS, TownSpec, generate_town  # noqa: E402
 
 OSM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "osm"
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _streets(seed: int, kind: str, spec: TownSpec = TownSpec()) -> frozenset:
@@ -103,7 +102,7 @@ def test_drive_takes_a_real_osm_file_as_town(extracts, tmp_path):
     out = tmp_path / "results.json"
     assert main(["drive", "--town", str(extracts / "West-Oakland.osm.bz2"), "--suite", "lane", "--lane-m", "60",
                  "--seeds", "1", "--failures", "none", "--expert", "--fusion", "none",
-                 "--checkpoint", str(ROOT / "checkpoints" / "lidar_hybrid.pt"), "--json", str(out)]) == 0
+                 "--checkpoint", "lidar", "--json", str(out)]) == 0
     results = json.loads(out.read_text())["results"]
     assert {r["town"] for r in results} == {str(extracts / "West-Oakland.osm.bz2")}
     assert len(results) == 2 and all(r["metrics"]["distance_m"] > 40.0 for r in results)

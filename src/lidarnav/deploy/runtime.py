@@ -13,8 +13,9 @@ The policy is a `lidarnav.models.Policy` (or any module honouring its contract:
 `policy(lidar: SparseTensor, route_map: Tensor [1, 2, S, S] in [0, 1] | None)` returns
 `(x [1, K], nig)`, nig None for a deterministic head or (gamma, nu, alpha, beta) each [1, K]; a
 truthy `uses_map` says it takes maps; a policy whose config has route_points > 0 is also given
-the route ahead, `route` [1, P, 2], as a third argument) or a checkpoint file (read by
-`models.checkpoint.load_policy`; `stored_prepare` gives the PrepareConfig it was trained with).
+the route ahead, `route` [1, P, 2], as a third argument) or a checkpoint file or role (`nav`:
+`models.checkpoint.resolve_checkpoint`; read by `models.checkpoint.load_policy`; `stored_prepare`
+gives the PrepareConfig it was trained with).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from lidarnav.data.prepare import PrepareConfig
 from lidarnav.data.routemap import ROUTE_CHANNEL, RouteMapper, match_to_route
 from lidarnav.deploy.fusion import EvidentialFusion, FusionMode, VarianceKind
 from lidarnav.deploy.odometry import OdometryEKF
-from lidarnav.models.checkpoint import load_policy
+from lidarnav.models.checkpoint import load_policy, resolve_checkpoint
 from lidarnav.models.evidential import epistemic_var, predictive_var
 from lidarnav.sparse import sparse_collate
 
@@ -139,8 +140,10 @@ def stored_prepare(record: dict) -> PrepareConfig | None:
 class Runtime:
     """The deployed driver: `step(scan, odometry, gps, route)` -> curvature (1/m) once per frame.
 
-    policy: a policy module (module docstring; put in eval mode here) or a checkpoint path;
-    fusion: "none" (instantaneous control), "uniform" or "evidential"; prepare: the
+    policy: a policy module (module docstring; put in eval mode here), a checkpoint path or a role
+    of the checkpoint index (`lidar`, `nav`, ...);
+    fusion: "none" (instantaneous control), "uniform", "evidential" or "evidential-aged" (the
+    fusion's modes, passed on to fusion.EvidentialFusion at its default process noise); prepare: the
     PrepareConfig of the training cache (voxel size, range filter, K and spacing, map image;
     default: the checkpoint's, else PrepareConfig()); variance: which NIG variance weights the
     fusion; show_route=False blanks the route channel of the map (roads only: a navigation
@@ -167,7 +170,7 @@ class Runtime:
         if not lead_s >= 0:
             raise ValueError(f"lead_s must be >= 0 s, got {lead_s}")
         if isinstance(policy, (str, os.PathLike)):
-            policy, record = load_policy(policy)
+            policy, record = load_policy(resolve_checkpoint(policy))
             prepare = prepare or stored_prepare(record)
         self.prepare = prepare = prepare or PrepareConfig()
         self.policy = policy.eval()

@@ -33,7 +33,7 @@ from lidarnav.eval.report import suite_tables, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, seed_range, suite_scenarios
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
-from lidarnav.models.checkpoint import load_policy
+from lidarnav.models.checkpoint import load_policy, resolve_checkpoint
 from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
 from lidarnav.sim.lidar import LidarConfig
 from lidarnav.sim.splits import OSM_DIR_ENV, REAL_TOWNS, SPLITS, split_towns
@@ -41,9 +41,9 @@ from lidarnav.sim.sensors import GPS_SIGMA_M
 
 FUSIONS = ("none", "uniform", "evidential")
 JOURNAL_SUFFIX = ".partial.jsonl"
-# the shipped policies live in the repository's checkpoints/ (with the commands that made them);
-# an installed copy of the package without the repository beside it has none
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parents[3] / "checkpoints" / "lidar_hybrid.pt"
+# what `lidarnav demo` drives unless told: a role of the shipped checkpoints' index
+# (models.checkpoint.resolve_checkpoint; an installed copy of the package has none)
+DEMO_CHECKPOINT = "lidar"
 
 
 def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False, census: dict | None = None) -> dict:
@@ -148,12 +148,15 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
                fusion_window_s: float | None = None, shadow: bool = False) -> list[Job]:
     """Every scenario with each checkpoint x fusion (and the expert reference), scenario-major.
 
-    without_route: also drive each map-taking checkpoint with the route left off its map;
+    checkpoints: files or roles of the checkpoint index (models.checkpoint.resolve_checkpoint),
+    resolved here so that the tables name the file; without_route: also drive each map-taking
+    checkpoint with the route left off its map;
     skip_repeated, lead_s, localise, fusion_window_s: the policies' runtimes' settings (Runtime); expert_timing: the
     expert's timing error (ExpertReference's timing_sigma); shadow: each policy rides beside the
     expert instead of steering (closed_loop.Shadow).
     """
     check_window(fusion_window_s)  # refused before any worker starts
+    checkpoints = [str(resolve_checkpoint(ckpt)) for ckpt in checkpoints]
     controllers = []
     for ckpt, name in zip(checkpoints, checkpoint_names(checkpoints)):
         policy, _ = load_policy(ckpt)
@@ -405,13 +408,13 @@ DEMO_FAILURES = FaultConfig(kinds=("blackout",), frames=10)
 
 
 def _demo(args: argparse.Namespace) -> int:
-    ckpt = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
-    if ckpt.exists():
+    try:
+        ckpt = resolve_checkpoint(args.checkpoint)
         checkpoints, note = [str(ckpt)], f"Checkpoint: {ckpt.name}."
-    else:
+    except FileNotFoundError as e:
         checkpoints = []
-        note = (f"NO CHECKPOINT: {ckpt} does not exist, so only the expert reference (true pose, "
-                f"not a learned model) drives; train one (`lidarnav train`) or pass --checkpoint.")
+        note = (f"NO CHECKPOINT ({e}): only the expert reference (true pose, not a learned model) "
+                f"drives; train one (`lidarnav train`) or pass --checkpoint.")
         print(note)
     scenarios = list(suite_scenarios("lane", 1, DEMO_FAILURES, args.lane_m))
     data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
@@ -428,7 +431,8 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     """`lidarnav drive`: the closed-loop suites."""
     p = sub.add_parser("drive", help="closed-loop evaluation suites in the simulator")
     p.add_argument("--checkpoint", action="append", default=[], metavar="CKPT",
-                   help="policy checkpoint (repeat for several models)")
+                   help="policy checkpoint: a file or a role of checkpoints/index.json (nav, lidar, recovery, ...; "
+                        "repeat for several models)")
     p.add_argument("--expert", action=argparse.BooleanOptionalAction, default=True,
                    help="the expert reference row beside the policies (true pose, not learned; it casts no LiDAR, "
                         "so it costs little; default on, --no-expert leaves it out)")
@@ -495,7 +499,9 @@ def add_report(sub: argparse._SubParsersAction) -> None:
 def add_demo(sub: argparse._SubParsersAction) -> None:
     """`lidarnav demo`: the reduced suite with the shipped checkpoint."""
     p = sub.add_parser("demo", help="lane-stable with LiDAR failures, three fusions, on a built-in dev town (dev-0)")
-    p.add_argument("--checkpoint", help=f"policy checkpoint (default: the shipped {SHIPPED_CHECKPOINT.name})")
+    p.add_argument("--checkpoint", default=DEMO_CHECKPOINT, metavar="CKPT",
+                   help="policy checkpoint: a file or a role of checkpoints/index.json (default %(default)s, the "
+                        "shipped lane keeper)")
     p.add_argument("--lane-m", type=float, default=300.0, help="metres per run (default %(default)s)")
     p.add_argument("--out", default="demo-report", metavar="DIR", help="report folder (default %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="runs side by side in worker processes (default %(default)s)")

@@ -31,6 +31,7 @@ from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
 from lidarnav.eval.closed_loop import Town
 from lidarnav.eval.scenarios import Scenario, lane_stable_path, straightest_start
 from lidarnav.files import json_safe, write_json
+from lidarnav.models.checkpoint import resolve_checkpoint
 from lidarnav.sim.lidar import LidarConfig
 
 DEFAULT_OFFSETS = (-1.0, -0.5, 0.0, 0.5, 1.0)
@@ -123,7 +124,11 @@ def straight_spots(town, count: int, seed: int = 0, ahead: float = 40.0) -> list
 
 
 def _run(args: argparse.Namespace) -> int:
-    runtime = Runtime(args.checkpoint, "none")
+    try:
+        checkpoint = resolve_checkpoint(args.checkpoint)
+    except FileNotFoundError as e:
+        raise SystemExit(f"lidarnav probe: error: {e}") from None
+    runtime = Runtime(checkpoint, "none")
     with tempfile.TemporaryDirectory() as tmp:
         town = Town.load(Scenario("lane", "probe", args.town, 0).write_town(Path(tmp)),
                          LidarConfig(azimuth_steps=args.azimuth_steps))
@@ -133,7 +138,7 @@ def _run(args: argparse.Namespace) -> int:
                                  args.seed, town.route_mapper(path), town.network.projection))
     stacked = (np.concatenate([getattr(r, f) for r in results]) for f in ("x0_offset", "x0_yaw", "x0_shifted"))
     merged = ProbeResult(results[0].offsets, results[0].yaws, *stacked)
-    print(f"{Path(args.checkpoint).name} on {args.town}, {args.spots} straight spots:")
+    print(f"{checkpoint.name} on {args.town}, {args.spots} straight spots:")
     print(f"  centring gain {merged.centring_gain:+.4f} 1/m per m    (x_0 by offset: "
           + ", ".join(f"{d:+g} m {v:+.4f}" for d, v in zip(merged.offsets, merged.x0_offset.mean(0))) + ")")
     print(f"  heading gain  {merged.heading_gain:+.4f} 1/m per rad  (x_0 by yaw: "
@@ -142,14 +147,15 @@ def _run(args: argparse.Namespace) -> int:
     print(f"  shifted scans {merged.shifted_centring_gain:+.4f} 1/m per m    (the centre scan shifted as the shift "
           f"augmentation does: {ratio:.1f}x the centring gain; far more than 1x means the policy reads the augmentation)")
     if args.json:
-        write_json(Path(args.json), {"checkpoint": str(args.checkpoint), "town": args.town, **merged.to_json()})
+        write_json(Path(args.json), {"checkpoint": str(checkpoint), "town": args.town, **merged.to_json()})
     return 0
 
 
 def add_probe(sub: argparse._SubParsersAction) -> None:
     """`lidarnav probe`: a policy's centring and heading gains."""
     p = sub.add_parser("probe", help="a policy's command against lateral offset and yaw on straight lanes")
-    p.add_argument("--checkpoint", required=True, metavar="CKPT")
+    p.add_argument("--checkpoint", required=True, metavar="CKPT",
+                   help="policy checkpoint: a file or a role of checkpoints/index.json (lidar, nav, ...)")
     p.add_argument("--town", default="dev-0", help="a town (`lidarnav drive --help` names them) or an OSM file; "
                                                   "choose on dev towns (default %(default)s)")
     p.add_argument("--spots", type=int, default=4, help="straight stretches to probe (default %(default)s)")

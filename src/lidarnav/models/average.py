@@ -7,7 +7,7 @@ import os
 
 import torch
 
-from .checkpoint import policy_record, read_checkpoint, save_checkpoint
+from .checkpoint import policy_record, read_checkpoint, resolve_checkpoint, save_checkpoint
 from .policy import Policy, PolicyConfig
 
 
@@ -37,7 +37,7 @@ def average_checkpoints(paths: list[str | os.PathLike]) -> dict:
 
 
 def _average_command(args: argparse.Namespace) -> int:
-    save_checkpoint(average_checkpoints(args.checkpoints), args.out)
+    save_checkpoint(average_checkpoints([resolve_checkpoint(c) for c in args.checkpoints]), args.out)
     print(f"wrote {args.out}: the mean of {len(args.checkpoints)} checkpoints")
     return 0
 
@@ -45,6 +45,7 @@ def _average_command(args: argparse.Namespace) -> int:
 def add_average(sub: argparse._SubParsersAction) -> None:
     """The `lidarnav average` sub-command."""
     p = sub.add_parser("average", help="average the weights of policies fine-tuned from one another")
-    p.add_argument("checkpoints", nargs="+", metavar="CKPT", help="policy checkpoints of one policy config")
+    p.add_argument("checkpoints", nargs="+", metavar="CKPT",
+                   help="policy checkpoints of one policy config: files or roles of checkpoints/index.json")
     p.add_argument("--out", required=True, metavar="CKPT", help="the averaged checkpoint")
     p.set_defaults(func=_average_command)
