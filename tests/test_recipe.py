@@ -29,8 +29,8 @@ def _edit(old: str, new: str, source: Path = TINY) -> str:
 
 
 @pytest.mark.parametrize("old, new, message", [
-    ("km = 0.12", "km = 0.12\nswerve_evry = 50", "'swerve_evry' is no option of lidarnav simulate"),
-    ("km = 0.12", "", "[[drives]] lane: needs towns and km"),
+    ("km = 0.08", "km = 0.08\nswerve_evry = 50", "'swerve_evry' is no option of lidarnav simulate"),
+    ("km = 0.08", "", "[[drives]] lane: needs towns and km"),
     ('towns = "train-1..2"', 'towns = ["test-1"]', "test-1 is of the test split"),
     ('towns = ["dev-0"]', 'towns = ["train-9"]', "from dev towns, not train-9"),
     ('towns = "train-1..2"', 'towns = ["dev-1"]', "dev-1 is a dev town"),
