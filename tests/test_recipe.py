@@ -98,3 +98,15 @@ def test_tiny_recipe_end_to_end_then_skipped_then_rerun_from_training(tmp_path):
     assess(units, work)
     assert all(u.state == "run" and "scans were deleted" in u.reason for u in units["simulate"])
     assert all("--min-range" in u.reason for u in units["prepare"])
+
+
+def test_a_variant_with_prepare_settings_of_its_own_trains_on_caches_of_its_own(tmp_path):
+    recipe = load_recipe(ROOT / "recipes" / "cpu.toml")
+    units = plan(recipe, Work(tmp_path))
+    fine = next(u for u in units["train"] if u.name == "voxel-0.2")
+    nav = next(u for u in units["train"] if u.name == "nav")
+    assert {u.outputs[0].parent.name for u in fine.inputs} == {"caches-voxel-0.2"}
+    assert {u.outputs[0].parent.name for u in nav.inputs} == {"caches"}
+    assert len(fine.inputs) == len(nav.inputs) == len(units["simulate"])
+    assert all("--voxel-size 0.2" in " ".join(u.argv) for u in fine.inputs)
+    assert {u.name.partition("@")[0] for u in fine.inputs} == {u.name for u in units["simulate"]}

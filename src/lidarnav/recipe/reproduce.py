@@ -2,7 +2,7 @@
 
     stage     unit (one each)            output                               command
     simulate  drive                      DIR/drives/<drive>                   lidarnav simulate
-    prepare   drive                      DIR/caches/<drive>                   lidarnav prepare
+    prepare   drive (x prepare setting)  DIR/caches/<drive> (DIR/caches-<model>/<drive>)  lidarnav prepare
     train     the model, each variant    DIR/runs/<model>, DIR/models/<model>.pt   lidarnav train
     evaluate  evaluation                 DIR/evaluate/<name>.json             lidarnav drive
     report    the recipe                 DIR/REPORT.md, DIR/report/<name>/    (tables, plots, times)
@@ -10,7 +10,8 @@
 Every unit is the `lidarnav` command a person would type, run in a subprocess with its output in
 DIR/logs/<stage>/<unit>.log. Drives are simulated and prepared one pipeline per drive, --workers
 drives side by side (so that with keep_scans = false a drive's raw scans are gone as soon as its
-cache is made); models train --workers at a time; evaluations run one after another, each with
+caches are made; a variant with prepare settings of its own trains on caches of its own, named
+after the first model that reads them); models train --workers at a time; evaluations run one after another, each with
 --workers episode processes.
 
 A unit's stamp (DIR/stamps/<stage>/<unit>.json) holds the digest of its settings (its command,
@@ -42,6 +43,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lidarnav.files import write_json
+from lidarnav.models.checkpoint import file_sha256
 from lidarnav.recipe.spec import Recipe, RecipeError, load_recipe
 
 STAGES = ("simulate", "prepare", "train", "evaluate", "report")
@@ -105,15 +107,20 @@ def plan(recipe: Recipe, work: Work, workers: int = 1) -> dict[str, list[Unit]]:
     from lidarnav.train.config import PRESETS
 
     units: dict[str, list[Unit]] = {stage: [] for stage in STAGES}
+    settings = {}  # each distinct prepare setting: the folder of its caches
+    for model in recipe.models:
+        settings.setdefault(model.prepare, "caches" if not settings else f"caches-{model.name}")
+    caches: dict[tuple, dict[str, list[str]]] = {key: {"train": [], "val": []} for key in settings}
     for drive in recipe.drives:
         sim = Unit("simulate", drive.name, ["simulate", "--town", drive.town, *drive.args, "--out", str(work / f"drives/{drive.name}")],
                    [work / f"drives/{drive.name}"], resumable=False)
-        prep = Unit("prepare", drive.name, ["prepare", str(work / f"drives/{drive.name}"), *recipe.prepare,
-                                            "--out", str(work / f"caches/{drive.name}")], [work / f"caches/{drive.name}"], [sim])
         units["simulate"].append(sim)
-        units["prepare"].append(prep)
-    caches = {role: [str(u.outputs[0]) for u, d in zip(units["prepare"], recipe.drives) if d.role == role]
-              for role in ("train", "val")}
+        for key, folder in settings.items():
+            out = work / f"{folder}/{drive.name}"
+            suffix = "" if folder == "caches" else f"@{folder.removeprefix('caches-')}"
+            units["prepare"].append(Unit("prepare", drive.name + suffix, ["prepare", str(sim.outputs[0]), *key, "--out", str(out)],
+                                         [out], [sim]))
+            caches[key][drive.role].append(str(out))
     trained = {}
     for model in recipe.models:
         config = model.config
@@ -122,12 +129,12 @@ def plan(recipe: Recipe, work: Work, workers: int = 1) -> dict[str, list[Unit]]:
             if not path.is_file():
                 raise RecipeError(f"{recipe.path}: model {model.name}: config file {path} does not exist")
             config = str(path)
-        argv = ["train", "--config", config, "--data", *caches["train"], "--val", *caches["val"],
+        argv = ["train", "--config", config, "--data", *caches[model.prepare]["train"], "--val", *caches[model.prepare]["val"],
                 "--out", str(work / f"runs/{model.name}")] + (["--set", *model.overrides] if model.overrides else [])
         if config not in PRESETS:
             argv += ["#", hashlib.sha256(Path(config).read_bytes()).hexdigest()]  # digest only, not passed on
         trained[model.name] = Unit("train", model.name, argv, [work / f"runs/{model.name}", work / f"models/{model.name}.pt"],
-                                   units["prepare"])
+                                   [u for u in units["prepare"] if u.outputs[0].parent.name == settings[model.prepare]])
         units["train"].append(trained[model.name])
     for ev in recipe.evaluations:
         checkpoints = [part for m in ev.models for part in ("--checkpoint", str(work / f"models/{m}.pt"))]
@@ -219,12 +226,14 @@ def _finish(unit: Unit, work: Work, wall: float, **fields) -> None:
     work.write_stamp(unit, state="done", wall_s=round(spent, 1), **fields)
 
 
-def _drive_pipeline(sim: Unit, prep: Unit, work: Work, keep_scans: bool, bars: dict) -> None:
-    """Simulate a drive and prepare its cache, as far as each needs; then drop its scans if asked."""
+def _drive_pipeline(sim: Unit, preps: list[Unit], work: Work, keep_scans: bool, bars: dict) -> None:
+    """Simulate a drive and prepare its caches, as far as each needs; then drop its scans if asked."""
     if sim.state != "kept":
         _finish(sim, work, _run(sim, work))
         bars["simulate"].update()
-    if prep.state != "kept":
+    for prep in preps:
+        if prep.state == "kept":
+            continue
         wall = _run(prep, work)
         if not any((prep.outputs[0] / "shards").glob("*")):
             raise StageError(f"stage prepare: {prep.name}: the cache {prep.outputs[0]} holds no samples; "
@@ -245,7 +254,7 @@ def _train_unit(unit: Unit, work: Work) -> None:
     shutil.copyfile(run / "best.pt", tmp)
     os.replace(tmp, model)
     _finish(unit, work, wall, best_epoch=best["epoch"], epochs=len(history),
-            val_mae_mean=best["val_mae_mean"], sha256=hashlib.sha256(model.read_bytes()).hexdigest())
+            val_mae_mean=best["val_mae_mean"], sha256=file_sha256(model))
 
 
 def _pool(jobs: Sequence, workers: int, work_fn) -> None:
@@ -320,12 +329,13 @@ def reproduce(recipe: Recipe, work: Work, workers: int = 1, rerun: str | None = 
         os.environ["OMP_NUM_THREADS"] = str(max(1, (os.cpu_count() or 1) // workers))
     walls: dict[str, float] = {}
     start = time.perf_counter()
-    pairs = [(s, p) for s, p in zip(units["simulate"], units["prepare"]) if s.state != "kept" or (p.state != "kept" and last >= 1)]
+    pairs = [(s, [p for p in units["prepare"] if p.inputs[0] is s]) for s in units["simulate"]]
+    pairs = [(s, ps) for s, ps in pairs if s.state != "kept" or (last >= 1 and any(p.state != "kept" for p in ps))]
     if pairs:
         with tqdm(total=len(units["simulate"]), initial=sum(s.state == "kept" for s in units["simulate"]),
                   desc="simulate", unit="drive", position=0) as sim_bar, \
              tqdm(total=len(units["prepare"]), initial=sum(p.state == "kept" for p in units["prepare"]), desc="prepare",
-                  unit="drive", position=1, disable=last < 1) as prep_bar:
+                  unit="cache", position=1, disable=last < 1) as prep_bar:
             if last == 0:
                 _pool([s for s, _ in pairs if s.state != "kept"], workers, lambda s: (_finish(s, work, _run(s, work)), sim_bar.update()))
             else:

@@ -11,7 +11,9 @@
     [prepare]     options of `lidarnav prepare` (voxel_size, map_route_points, localise, ...)
     [train]       name (the model's, default "nav"), config (a preset or JSON file) and set, a
                   table of `lidarnav train --set` overrides
-    [variants.X]  an ablation model X: set (overrides on top of [train]'s) and optionally config
+    [variants.X]  an ablation model X: set (overrides on top of [train]'s), optionally config,
+                  and prepare (options on top of [prepare]'s: the variant then trains on caches of
+                  its own, e.g. another voxel size)
     [deploy]      options of `lidarnav drive` that make the deployment setting (fusion window,
                   lead, ...): given to every evaluation, which may not set them itself
     [[evaluate]]  an evaluation: name, models (default the [train] model; "*" for all), and
@@ -61,11 +63,13 @@ class DriveSpec:
 
 @dataclass(frozen=True)
 class ModelSpec:
-    """One model to train: its name, preset or config file, and `--set` overrides."""
+    """One model to train: its name, preset or config file, `--set` overrides and the
+    `lidarnav prepare` options of the caches it trains on."""
 
     name: str
     config: str
     overrides: tuple[str, ...]
+    prepare: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,6 @@ class Recipe:
     description: str
     keep_scans: bool
     drives: tuple[DriveSpec, ...]
-    prepare: tuple[str, ...]
     models: tuple[ModelSpec, ...]
     deploy: tuple[str, ...]
     evaluations: tuple[EvalSpec, ...]
@@ -219,7 +222,7 @@ def _override(key: str, value) -> str:
     return f"{key}={value if isinstance(value, str) else json.dumps(value)}"
 
 
-def _models(data: dict, voxel_size: float, where: str) -> list[ModelSpec]:
+def _models(data: dict, parser: argparse.ArgumentParser, where: str) -> list[ModelSpec]:
     from lidarnav.train.config import load_config
 
     train = dict(data.get("train", {}))
@@ -228,27 +231,32 @@ def _models(data: dict, voxel_size: float, where: str) -> list[ModelSpec]:
     config = train.pop("config", "cpu")
     if train:
         raise RecipeError(f"{where}: [train] takes name, config and set, not {sorted(train)}")
-    specs = [(name, config, base, "[train]")]
+    prepare = dict(data.get("prepare", {}))
+    specs = [(name, config, base, prepare, "[train]")]
     for variant, table in data.get("variants", {}).items():
         table = dict(table)
         extra = table.pop("set", {})
         own_config = table.pop("config", config)
+        own_prepare = table.pop("prepare", {})
         if table:
-            raise RecipeError(f"{where}: [variants.{variant}] takes set and config, not {sorted(table)}")
-        specs.append((variant, own_config, {**base, **extra}, f"[variants.{variant}]"))
+            raise RecipeError(f"{where}: [variants.{variant}] takes set, config and prepare, not {sorted(table)}")
+        specs.append((variant, own_config, {**base, **extra}, {**prepare, **own_prepare}, f"[variants.{variant}]"))
     models = []
-    for name, config, overrides, at in specs:
+    for name, config, overrides, prepare, at in specs:
         pairs = tuple(_override(k, v) for k, v in overrides.items())
+        argv = options_argv(parser, "prepare", prepare, f"{where}: {at} (prepare)")
+        check_argv(parser, argv, f"{where}: {at} (prepare)", ["d", "--out", "c"])
+        voxel_size = parser.parse_args(["d", "--out", "c"] + argv).voxel_size
         try:
             trained = load_config(config).with_overrides(pairs)
         except ValueError as e:
             raise RecipeError(f"{where}: {at}: {e}") from None
         if trained.voxel_size != voxel_size:
             raise RecipeError(f"{where}: {at}: trains at voxel_size {trained.voxel_size} on caches of "
-                              f"{voxel_size} ([prepare] voxel_size)")
+                              f"{voxel_size} (prepare voxel_size)")
         if trained.init or trained.init_encoder:
             raise RecipeError(f"{where}: {at}: a recipe trains from nothing; init and init_encoder are not allowed")
-        models.append(ModelSpec(name, config, pairs))
+        models.append(ModelSpec(name, config, pairs, tuple(argv)))
     if len({m.name for m in models}) != len(models):
         raise RecipeError(f"{where}: a model name is used twice")
     return models
@@ -299,12 +307,7 @@ def load_recipe(path: str | Path) -> Recipe:
         raise RecipeError(f"{where}: [recipe] takes name, description and keep_scans (true or false)")
     parsers = _parsers()
     drives = _drives(data.get("drives", []), parsers["simulate"], where)
-    prepare_table = dict(data.get("prepare", {}))
-    prepare = options_argv(parsers["prepare"], "prepare", prepare_table, f"{where}: [prepare]")
-    check_argv(parsers["prepare"], prepare, f"{where}: [prepare]", ["d", "--out", "c"])
-    voxel_size = parsers["prepare"].parse_args(["d", "--out", "c"] + prepare).voxel_size
-    models = _models(data, voxel_size, where)
+    models = _models(data, parsers["prepare"], where)
     deploy, evaluations = _evaluations(data, parsers["drive"], models, where)
-    return Recipe(path, name, description, keep_scans, tuple(drives), tuple(prepare), tuple(models),
-                  tuple(deploy), tuple(evaluations))
+    return Recipe(path, name, description, keep_scans, tuple(drives), tuple(models), tuple(deploy), tuple(evaluations))
 
