@@ -110,3 +110,13 @@ def test_a_variant_with_prepare_settings_of_its_own_trains_on_caches_of_its_own(
     assert len(fine.inputs) == len(nav.inputs) == len(units["simulate"])
     assert all("--voxel-size 0.2" in " ".join(u.argv) for u in fine.inputs)
     assert {u.name.partition("@")[0] for u in fine.inputs} == {u.name for u in units["simulate"]}
+
+
+def test_a_config_file_is_read_beside_the_recipe_and_its_content_is_a_setting(tmp_path):
+    (tmp_path / "mine.json").write_text(json.dumps({"voxel_size": 0.4, "epochs": 1}))
+    path = _recipe(tmp_path, _edit('config = "cpu"', 'config = "mine.json"'))
+    nav = plan(load_recipe(path), Work(tmp_path / "w"))["train"][0]
+    assert nav.argv[nav.argv.index("--config") + 1] == str((tmp_path / "mine.json").resolve())
+    before = nav.digest
+    (tmp_path / "mine.json").write_text(json.dumps({"voxel_size": 0.4, "epochs": 2}))
+    assert plan(load_recipe(path), Work(tmp_path / "w"))["train"][0].digest != before

@@ -124,15 +124,10 @@ def plan(recipe: Recipe, work: Work, workers: int = 1) -> dict[str, list[Unit]]:
     trained = {}
     for model in recipe.models:
         config = model.config
-        if config not in PRESETS:  # a settings file, next to the recipe: its content is part of the settings
-            path = (recipe.path.parent / config).resolve()
-            if not path.is_file():
-                raise RecipeError(f"{recipe.path}: model {model.name}: config file {path} does not exist")
-            config = str(path)
         argv = ["train", "--config", config, "--data", *caches[model.prepare]["train"], "--val", *caches[model.prepare]["val"],
                 "--out", str(work / f"runs/{model.name}")] + (["--set", *model.overrides] if model.overrides else [])
-        if config not in PRESETS:
-            argv += ["#", hashlib.sha256(Path(config).read_bytes()).hexdigest()]  # digest only, not passed on
+        if config not in PRESETS:  # a settings file: its content is part of the settings, not passed on
+            argv += ["#", file_sha256(config)]
         trained[model.name] = Unit("train", model.name, argv, [work / f"runs/{model.name}", work / f"models/{model.name}.pt"],
                                    [u for u in units["prepare"] if u.outputs[0].parent.name == settings[model.prepare]])
         units["train"].append(trained[model.name])

@@ -9,7 +9,8 @@
                   drive's seed is its town's number plus seed_offset unless `seed` is given. A
                   list given to a one-value option is cycled over the group's towns.
     [prepare]     options of `lidarnav prepare` (voxel_size, map_route_points, localise, ...)
-    [train]       name (the model's, default "nav"), config (a preset or JSON file) and set, a
+    [train]       name (the model's, default "nav"), config (a preset, or a JSON file named
+                  relative to the recipe) and set, a
                   table of `lidarnav train --set` overrides
     [variants.X]  an ablation model X: set (overrides on top of [train]'s), optionally config,
                   and prepare (options on top of [prepare]'s: the variant then trains on caches of
@@ -222,8 +223,8 @@ def _override(key: str, value) -> str:
     return f"{key}={value if isinstance(value, str) else json.dumps(value)}"
 
 
-def _models(data: dict, parser: argparse.ArgumentParser, where: str) -> list[ModelSpec]:
-    from lidarnav.train.config import load_config
+def _models(data: dict, parser: argparse.ArgumentParser, where: str, folder: Path) -> list[ModelSpec]:
+    from lidarnav.train.config import PRESETS, load_config
 
     train = dict(data.get("train", {}))
     base = train.pop("set", {})
@@ -243,6 +244,8 @@ def _models(data: dict, parser: argparse.ArgumentParser, where: str) -> list[Mod
         specs.append((variant, own_config, {**base, **extra}, {**prepare, **own_prepare}, f"[variants.{variant}]"))
     models = []
     for name, config, overrides, prepare, at in specs:
+        if config not in PRESETS:  # a settings file, named relative to the recipe
+            config = str((folder / config).resolve())
         pairs = tuple(_override(k, v) for k, v in overrides.items())
         argv = options_argv(parser, "prepare", prepare, f"{where}: {at} (prepare)")
         check_argv(parser, argv, f"{where}: {at} (prepare)", ["d", "--out", "c"])
@@ -307,7 +310,7 @@ def load_recipe(path: str | Path) -> Recipe:
         raise RecipeError(f"{where}: [recipe] takes name, description and keep_scans (true or false)")
     parsers = _parsers()
     drives = _drives(data.get("drives", []), parsers["simulate"], where)
-    models = _models(data, parsers["prepare"], where)
+    models = _models(data, parsers["prepare"], where, path.parent)
     deploy, evaluations = _evaluations(data, parsers["drive"], models, where)
     return Recipe(path, name, description, keep_scans, tuple(drives), tuple(models), tuple(deploy), tuple(evaluations))
 
