@@ -21,6 +21,7 @@ COMMANDS = [
     ("lidarnav.sim.simulate", "add_simulate"),
     ("lidarnav.data.prepare", "add_prepare"),
     ("lidarnav.data.rosbag", "add_bag"),
+    ("lidarnav.data.drive2bag", "add_drive2bag"),
     ("lidarnav.eval.bench", "add_bench"),
     ("lidarnav.eval.commands", "add_drive"),
     ("lidarnav.eval.commands", "add_report"),
