@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from lidarnav.data.drive import Drive, DriveWriter, OXTS_DTYPE  # noqa: E402
-from lidarnav.data.drive2bag import _quaternion, drive_to_bag  # noqa: E402
+from lidarnav.data.drive2bag import rpy_to_quaternion, drive_to_bag  # noqa: E402
 from lidarnav.data.rosbag import _quat_to_rpy, bag_to_drive  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_raw_2011_09_26" / "2011_09_26_drive_0001_sync"
@@ -27,7 +27,7 @@ def _close(a: np.ndarray, b: np.ndarray, fields=KEPT) -> None:
 def test_quaternion_inverts_the_readers_rpy():
     rng = np.random.default_rng(0)
     rpy = np.column_stack([rng.uniform(-np.pi, np.pi, 50), rng.uniform(-1.5, 1.5, 50), rng.uniform(-np.pi, np.pi, 50)])
-    q = np.array([_quaternion(*row) for row in rpy])
+    q = np.array([rpy_to_quaternion(*row) for row in rpy])
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
     back = np.column_stack(_quat_to_rpy(*q.T))
     np.testing.assert_allclose(back, rpy, atol=1e-9)

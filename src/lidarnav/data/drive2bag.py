@@ -37,7 +37,7 @@ from lidarnav.data.rosbag import BagTopics
 _FLOAT32 = 7  # sensor_msgs/PointField datatype code
 
 
-def _quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+def rpy_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of the rotation yaw about z, then pitch about y, then roll about x (ZYX)."""
     cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (np.cos, np.sin))
     return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
@@ -61,7 +61,7 @@ class _Messages:
         return self._t("geometry_msgs/msg/Vector3")(x=float(x), y=float(y), z=float(z))
 
     def quaternion(self, rec: np.void):
-        x, y, z, w = _quaternion(float(rec["roll"]), float(rec["pitch"]), float(rec["yaw"]))
+        x, y, z, w = rpy_to_quaternion(float(rec["roll"]), float(rec["pitch"]), float(rec["yaw"]))
         return self._t("geometry_msgs/msg/Quaternion")(x=x, y=y, z=z, w=w)
 
     def cloud(self, scan: np.ndarray, stamp_ns: int):
