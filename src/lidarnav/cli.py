@@ -27,6 +27,7 @@ COMMANDS = [
     ("lidarnav.eval.commands", "add_report"),
     ("lidarnav.eval.commands", "add_demo"),
     ("lidarnav.eval.probe", "add_probe"),
+    ("lidarnav.eval.openloop", "add_evaluate"),
     ("lidarnav.eval.recording", "add_view"),
     ("lidarnav.train.trainer", "add_train"),
     ("lidarnav.models.average", "add_average"),

@@ -41,7 +41,7 @@ from lidarnav.data.cache import collate
 from lidarnav.data.prepare import PrepareConfig
 from lidarnav.files import write_json
 from lidarnav.models.checkpoint import code_version, policy_record, read_checkpoint, save_checkpoint
-from lidarnav.models.evidential import epistemic_var, hybrid_loss, nig_nll
+from lidarnav.models.evidential import NIG, epistemic_var, hybrid_loss, nig_nll
 from lidarnav.models.heads import PolicyOutput
 from lidarnav.models.policy import Policy, PolicyConfig
 from lidarnav.train import distributed
@@ -89,6 +89,22 @@ def run_policy(model: torch.nn.Module, batch: dict, uses_map: bool, device: torc
     if "route" not in batch:
         return model(lidar, batch["map"].to(device))
     return model(lidar, batch["map"].to(device), batch["route"].to(device))
+
+
+@torch.no_grad()
+def predict(policy: torch.nn.Module, dataset: Dataset, uses_map: bool, batch_size: int, workers: int = 0,
+            device: torch.device = torch.device("cpu")) -> tuple[PolicyOutput, torch.Tensor]:
+    """The policy's output on every sample of `dataset`, in order (on the CPU), and the labels y [N, K]."""
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate, num_workers=workers)
+    xs, nigs, ys = [], [], []
+    for batch in loader:
+        out = run_policy(policy, batch, uses_map, device)
+        xs.append(out.x.cpu())
+        ys.append(batch["y"])
+        if out.nig is not None:
+            nigs.append([part.cpu() for part in out.nig])
+    nig = NIG(*(torch.cat(part) for part in zip(*nigs))) if nigs else None
+    return PolicyOutput(torch.cat(xs), nig), torch.cat(ys)
 
 
 def policy_config(config: TrainConfig, prepare: PrepareConfig) -> PolicyConfig:
@@ -261,21 +277,13 @@ class Trainer:
                 writer.add_scalar("train/scans_per_s", rate, self.step)
         return total / max(count, 1)
 
-    @torch.no_grad()
     def _predict(self, policy: Policy, dataset: Dataset) -> dict[str, np.ndarray]:
-        loader = DataLoader(dataset, batch_size=self.config.val_batch_size, shuffle=False, collate_fn=collate,
-                            num_workers=self.config.workers)
-        parts: dict[str, list] = {"x": [], "y": [], "loss": [], "var": [], "nll": []}
-        for batch in loader:
-            out = run_policy(policy, batch, self.config.map, self.ctx.device)
-            y = batch["y"].to(self.ctx.device)
-            parts["x"].append(out.x.cpu())
-            parts["y"].append(y.cpu())
-            parts["loss"].append(policy_loss(out, y, self.config).cpu() * len(y))
-            if out.nig is not None:
-                parts["var"].append(epistemic_var(*out.nig[1:]).cpu())
-                parts["nll"].append(nig_nll(y, *out.nig).cpu())
-        return {k: torch.cat(v).numpy() if k != "loss" else np.array([float(t) for t in v]) for k, v in parts.items() if v}
+        out, y = predict(policy, dataset, self.config.map, self.config.val_batch_size, self.config.workers, self.ctx.device)
+        parts = {"x": out.x.numpy(), "y": y.numpy(), "loss": np.array([float(policy_loss(out, y, self.config)) * len(y)])}
+        if out.nig is not None:
+            parts["var"] = epistemic_var(*out.nig[1:]).numpy()
+            parts["nll"] = nig_nll(y, *out.nig).numpy()
+        return parts
 
     def validate(self, policy: Policy | None = None) -> dict:
         """Validation figures of `policy` (default the one training) on the held-out drives (see
