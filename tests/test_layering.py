@@ -2,7 +2,7 @@
 
 The rooms of the package stand in layers, bottom to top (`LAYERS`, the one table of them):
 
-    shared utilities   lidarnav/__init__.py, files.py, plain.py
+    shared utilities   lidarnav/__init__.py, files.py, plain.py, car.py
     sparse             the sparse-convolution engine
     models, data       the policy's networks and checkpoints; drive logs to training samples
     train, deploy, sim training; the runtime that drives a car; the LiDAR driving simulator
@@ -27,7 +27,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # bottom to top; each layer's rooms, each room the names it holds directly under lidarnav/
 # (a module's file stem or a package's folder; "__init__" is lidarnav/__init__.py itself)
 LAYERS = (
-    {"shared utilities": {"__init__", "files", "plain"}},
+    {"shared utilities": {"__init__", "files", "plain", "car"}},
     {"sparse": {"sparse"}},
     {"models": {"models"}, "data": {"data"}},
     {"train": {"train"}, "deploy": {"deploy"}, "sim": {"sim"}},

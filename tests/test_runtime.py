@@ -13,30 +13,42 @@ from lidarnav.data.labels import LabelConfig
 from lidarnav.data.osm import LocalProjection, OsmNode, OsmWay, write_osm
 from lidarnav.data.prepare import PrepareConfig
 from lidarnav.data.routemap import MapConfig, RouteMapper
+from lidarnav.car import CarLimits
 from lidarnav.deploy import GpsFix, Odometry, Runtime
+from lidarnav.deploy.runtime import PREDICT_S, REANCHOR_READINGS
 from lidarnav.models import Policy, PolicyConfig, nig_from_raw
 from lidarnav.models.average import average_checkpoints
 from lidarnav.models.checkpoint import policy_record, read_checkpoint, save_checkpoint
+from lidarnav.sim.faults import ODOMETRY_FAULT_KINDS, OdometryFaultConfig, OdometryFaultInjector
+from lidarnav.sim.vehicle import VehicleParams
 from lidarnav.sparse import global_avg_pool
 
 K = 4
 PREP = PrepareConfig(labels=LabelConfig(k=K))
+MAP_CELLS = 4  # StandIn reads the map at 4 x 4 cells a channel
 
 
 class StandIn(nn.Module):
-    """A tiny hybrid policy for wiring tests: pooled voxel features -> K controls and NIG."""
+    """A tiny hybrid policy for wiring tests: pooled voxel features -> K controls and NIG.
 
-    def __init__(self, uses_map: bool = False):
+    The controls are `steer` tanh(.): within the car's curvature limit (0.2 1/m) by default, so
+    that the command is the fused control; a larger `steer` commands beyond it."""
+
+    def __init__(self, uses_map: bool = False, steer: float = 0.15):
         super().__init__()
         torch.manual_seed(0)
         self.lin = nn.Linear(4, 5 * K)
+        self.map_lin = nn.Linear(2 * MAP_CELLS ** 2, 5 * K)  # the map's channels pooled to a coarse grid
         self.uses_map = uses_map
+        self.steer = steer
         self.seen = []  # (voxels, route map) per call
 
     def forward(self, lidar, route_map=None):
         self.seen.append((lidar.feats.shape[0], route_map))
         out = self.lin(global_avg_pool(lidar))
-        return out[:, :K], nig_from_raw(out[:, K:].reshape(-1, K, 4))
+        if route_map is not None:
+            out = out + self.map_lin(nn.functional.adaptive_avg_pool2d(route_map, MAP_CELLS).flatten(1))
+        return self.steer * torch.tanh(out[:, :K]), nig_from_raw(out[:, K:].reshape(-1, K, 4))
 
 
 def _scan(rng, n=3000):
@@ -150,6 +162,11 @@ def _straight_route(tmp_path):
     la, lo = proj.to_latlon(np.array([-250.0, 250.0]), np.array([-250.0, 250.0]))
     osm = write_osm(tmp_path / "map.osm", nodes, ways, (float(la[0]), float(lo[0]), float(la[1]), float(lo[1])))
     return RouteMapper(osm, np.stack([lat, lon], 1)), proj
+
+
+@pytest.fixture(scope="module")
+def straight_route(tmp_path_factory):
+    return _straight_route(tmp_path_factory.mktemp("route"))
 
 
 def test_route_map_follows_the_gps_fix(tmp_path):
@@ -338,8 +355,146 @@ def test_fusion_window_keeps_only_the_recent_predictions():
     assert u == pytest.approx((preds[-1][0] + preds[-2][1]) / 2)
 
 
+def test_command_is_kept_within_the_cars_curvature_limit():
+    rng = np.random.default_rng(7)
+    rt = Runtime(StandIn(steer=5.0), fusion="none", prepare=PREP)
+    limit = CarLimits().max_curvature
+    for i in range(5):
+        u = rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0))
+        assert u == rt.last.command == np.clip(rt.last.control, -limit, limit)
+    assert abs(rt.last.control) > limit  # the policy asks for more than the car can steer
+
+
+def test_the_runtime_judges_by_the_limits_the_simulated_car_has():
+    assert VehicleParams().limits == CarLimits() == Runtime(StandIn(), prepare=PREP).limits
+    with pytest.raises(ValueError, match="finite and positive"):
+        CarLimits(max_speed=math.inf)
+
+
+def test_impossible_speeds_and_yaw_rates_are_rejected_and_counted():
+    (faulty, clean), scan, t = _twins()
+    for odometry, said in ((Odometry(t, 500.0, 0.01), "beyond the car's 60 m/s"),
+                           (Odometry(t + 0.1, 25.0, 0.01), "beyond the car's acceleration"),
+                           (Odometry(t + 0.2, 10.0, 3.0), "beyond the car's steering lock")):
+        u = faulty.step(scan, odometry)
+        assert u == pytest.approx(clean.step(scan, replace(odometry, speed=10.0, yaw_rate=0.01)), rel=1e-6)
+        assert said in faulty.last.degraded[0] and faulty.last.failed == ()
+        assert faulty.last.d == pytest.approx(clean.last.d, abs=1e-3)  # predicted on, not jumped 50 m
+    assert faulty.faults == {"speed": 2, "yaw_rate": 1} and not clean.faults
+    for i in range(1, 11):  # speeds the car can reach are taken: it brakes at 3.5 m/s^2 for a second
+        faulty.step(scan, Odometry(t + 0.2 + 0.1 * i, 10.0 - 0.35 * i, 0.01))
+        assert faulty.last.degraded == ()
+
+
+def test_a_wrong_first_speed_is_outvoted_by_the_readings_that_agree():
+    rng = np.random.default_rng(8)
+    rt = Runtime(StandIn(), prepare=PREP)
+    rt.step(_scan(rng), Odometry(0.0, 40.0, 0.0))  # nothing to judge the first reading by
+    said = []
+    for i in range(1, 5):
+        rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0))
+        said.append(rt.last.degraded)
+    assert all("rejected" in d[0] for d in said[:2]) and "the last good one was the outlier" in said[2][0]
+    assert said[3] == () and rt.odometry.estimate().speed == pytest.approx(10.0, abs=0.01)
+
+
+def test_odometry_is_predicted_for_a_bounded_time_then_the_command_is_unfused():
+    (faulty, clean), _, t = _twins()
+    rng = np.random.default_rng(9)
+    frames = int(PREDICT_S / 0.1 + 1e-9)
+    for i in range(frames + 3):
+        scan = _scan(rng)
+        u = faulty.step(scan, Odometry(t + 0.1 * i, None, 0.01))
+        clean.step(scan, Odometry(t + 0.1 * i, 10.0, 0.01))
+        info = faulty.last
+        assert math.isfinite(u) and "speed not measured: predicted" in info.degraded[0]
+        if i < frames:  # within the bound: fused as ever, the distance predicted on
+            assert info.failed == () and u == pytest.approx(clean.last.command, rel=1e-6)
+        else:  # past it: this frame's own prediction for the place lead_s on (0.3 s at 10 m/s: 3 m)
+            assert info.failed == ("speed",) and "past 0.5 s: failed" in info.degraded[0]
+            assert u == pytest.approx(info.prediction[3], rel=1e-6)
+    assert faulty.faults["speed"] == frames + 3
+
+
+def test_a_clock_that_steps_back_is_corrected_once_past_the_bound():
+    (faulty, clean), _, t = _twins()
+    rng = np.random.default_rng(10)
+    d = faulty.last.d
+    for i in range(12):  # the clock stepped back by 100 s and runs on from there
+        scan = _scan(rng)
+        faulty.step(scan, Odometry(t + 0.1 * i - 100.0, 10.0, 0.01))
+        clean.step(scan, Odometry(t + 0.1 * i, 10.0, 0.01))
+        info = faulty.last
+        if i < 5:  # up to 0.5 s: the frames' odometry rejected
+            assert "does not advance" in info.degraded[0] and info.d == d and info.failed == ()
+        if i == 5:  # 0.6 s since the last good time: corrected, the distance predicted over the gap
+            assert "the clock is taken to have stepped by -100 s" in info.degraded[0] and info.failed == ("time",)
+            assert info.d == pytest.approx(clean.last.d, abs=1e-3)
+        if i > 5:
+            assert info.degraded == () and info.d == pytest.approx(clean.last.d, abs=1e-3)
+    assert faulty.last.command == pytest.approx(clean.last.command, rel=1e-9)
+
+
+def test_a_gps_fix_kilometres_off_is_rejected_and_a_wrong_first_fix_outvoted(tmp_path):
+    route, proj = _straight_route(tmp_path)
+    rng = np.random.default_rng(11)
+
+    def fix(x, y=0.0):
+        lat, lon = proj.to_latlon(np.array(x), np.array(y))
+        return GpsFix(float(lat), float(lon), 0.0)
+
+    policy = StandIn(uses_map=True)
+    rt = Runtime(policy, prepare=PREP, localise=False)
+    for i, (x, y) in enumerate([(0.0, 0.0), (1.0, 0.0), (1.0, 5000.0), (3.0, 0.0)]):
+        rt.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0), fix(x, y), route)
+        assert (i == 2) == bool(rt.last.degraded)
+        if i == 2:  # 5 km off: rejected, the map drawn as with no fix
+            assert "rejected" in rt.last.degraded[0] and policy.seen[-1][1].max() == 0.0
+    assert rt.faults == {"gps": 1} and rt.last.progress == pytest.approx(203.0, abs=0.5)
+    wrong = Runtime(StandIn(uses_map=True), prepare=PREP, localise=False)
+    for i, x in enumerate([4000.0, 0.0, 1.0, 2.0, 3.0]):  # the first fix 4 km off, then good ones
+        wrong.step(_scan(rng), Odometry(0.1 * i, 10.0, 0.0), fix(x), route)
+        if i in (1, 2):
+            assert "rejected" in wrong.last.degraded[0]
+        if i == 3:
+            assert "the last good one was the outlier" in wrong.last.degraded[0]
+    assert wrong.last.degraded == ()
+    assert wrong.last.progress == pytest.approx(203.0, abs=0.5)  # matched anew on the route
+
+
+def test_the_closed_loops_odometry_failures_are_flagged_and_steered_through():
+    config = OdometryFaultConfig(every_m=20.0)
+    injector = OdometryFaultInjector(config, seed=3)
+    faulty, clean = (Runtime(StandIn(), prepare=PREP, lead_s=0.3) for _ in range(2))
+    rng = np.random.default_rng(12)
+    kinds = []
+    for i in range(200):  # 10 m/s: 200 m, a failure at 10, 30, ... 190 m
+        scan, t = _scan(rng, 500), 0.1 * i
+        stamp, speed, kind = injector.apply(t, 10.0, float(i))
+        u = faulty.step(scan, Odometry(stamp, speed, 0.01))
+        v = clean.step(scan, Odometry(t, 10.0, 0.01))
+        assert math.isfinite(u) and bool(kind) <= bool(faulty.last.degraded)
+        assert faulty.last.failed in ((), ("time",))  # no input predicted past the bound but after a clock step
+        kinds.append(kind)
+        if kind is None and kinds[-K - 2:-1] == [None] * (K + 1):  # the fusion's history flushed
+            assert u == pytest.approx(v, rel=1e-6)
+    assert set(kinds) == {None, *ODOMETRY_FAULT_KINDS} and kinds.count(None) == 200 - 10 * config.frames
+
+
 SCAN_FAULTS = st.sampled_from(["nan", "inf", "huge", "empty", "shape", "float64", "duplicated"])
-ODOMETRY_FAULTS = st.sampled_from(["no speed", "no yaw rate", "nan speed", "repeated time", "time back", "nan time"])
+ODOMETRY_FAULTS = st.sampled_from(["no speed", "no yaw rate", "nan speed", "text speed", "speed spike", "speed jump",
+                                   "yaw spike", "repeated time", "time back", "nan time"])
+GPS_FAULTS = st.sampled_from(["no fix", "nan fix", "nan heading", "far fix"])
+# faults that always leave a mark on the named input (others, like an empty scan, need not)
+MARKS = {"nan": "returns", "inf": "returns", "huge": "returns", "shape": "scan", "no speed": "speed",
+         "nan speed": "speed", "text speed": "speed", "speed spike": "speed", "speed jump": "speed",
+         "no yaw rate": "yaw_rate", "yaw spike": "yaw_rate", "repeated time": "time", "time back": "time",
+         "nan time": "time", "no fix": "gps", "nan fix": "gps", "nan heading": "gps", "far fix": "gps"}
+# good frames after the faults: enough good readings to outvote a wrong reference (at least
+# REANCHOR_READINGS, and more than the faulty readings that agreed with it: at most one a frame
+# of the faults), then K frames flush the fusion's history, then the commands are compared on a few
+COMPARED_FRAMES = 3
+SPEED, YAW_RATE = 10.0, 0.01  # 1 m a frame at 10 Hz: one lookahead bin a frame
 
 
 def _faulty_scan(scan: np.ndarray, fault: str):
@@ -358,37 +513,82 @@ def _faulty_scan(scan: np.ndarray, fault: str):
     return np.vstack([scan, scan])
 
 
-def _faulty_odometry(t: float, last: float, fault: str) -> Odometry:
-    return {"no speed": Odometry(t, None, 0.01), "no yaw rate": Odometry(t, 10.0, None),
-            "nan speed": Odometry(t, math.nan, 0.01), "repeated time": Odometry(last, 10.0, 0.01),
-            "time back": Odometry(last - 1.0, 10.0, 0.01), "nan time": Odometry(math.nan, 10.0, 0.01)}[fault]
+def _faulty_odometry(t: float, taken: float, fault: str) -> Odometry:
+    """Odometry at time t with one fault: the clock faults read the last time the runtime took
+    (`taken`), a second before it, or none (a glitch of that frame, or, repeated, a clock that
+    stalls or steps back)."""
+    return {"no speed": Odometry(t, None, YAW_RATE), "no yaw rate": Odometry(t, SPEED, None),
+            "nan speed": Odometry(t, math.nan, YAW_RATE), "text speed": Odometry(t, "10 m/s", YAW_RATE),
+            "speed spike": Odometry(t, 500.0, YAW_RATE), "speed jump": Odometry(t, 3.0 * SPEED, YAW_RATE),
+            "yaw spike": Odometry(t, SPEED, 50.0), "repeated time": Odometry(taken, SPEED, YAW_RATE),
+            "time back": Odometry(taken - 1.0, SPEED, YAW_RATE), "nan time": Odometry(math.nan, SPEED, YAW_RATE)}[fault]
 
 
-@settings(max_examples=60, deadline=None)
-@given(faults=st.lists(st.tuples(st.one_of(st.none(), SCAN_FAULTS), st.one_of(st.none(), ODOMETRY_FAULTS)),
-                       min_size=1, max_size=12),
-       fusion=st.sampled_from(["none", "uniform", "evidential"]))
-def test_any_sequence_of_sensor_faults_gives_finite_commands_and_is_forgotten(faults, fusion):
-    rng = np.random.default_rng(len(faults))
-    faulty, clean = (Runtime(StandIn(), fusion, prepare=PREP) for _ in range(2))
-    t, accepted = 0.0, None  # the last time the odometry took
-    for scan_fault, odometry_fault in faults:
+def _faulty_gps(good: GpsFix, fault: str, frame: int, proj) -> GpsFix | None:
+    if fault == "no fix":
+        return None
+    if fault == "nan fix":
+        return GpsFix(math.nan, math.nan, good.heading)
+    if fault == "nan heading":
+        return replace(good, heading=math.nan)
+    lat, lon = proj.to_latlon(np.array(5000.0 * math.cos(frame)), np.array(5000.0 * math.sin(frame)))
+    return GpsFix(float(lat), float(lon), good.heading)  # 5 km off, each time elsewhere
+
+
+FAULT_RUNS = st.lists(st.tuples(st.one_of(st.none(), SCAN_FAULTS), st.one_of(st.none(), ODOMETRY_FAULTS),
+                                st.one_of(st.none(), GPS_FAULTS), st.integers(1, 8)), min_size=1, max_size=6)
+
+
+def _drive_through_faults(make_policy, runs, fusion, route=None, proj=None):
+    """Drive a runtime through `runs` of (scan, odometry, GPS fault, frames) and then good frames
+    beside one that sees only the good frames; both LiDAR-only and navigation policies."""
+    rng = np.random.default_rng(len(runs))
+    faulty, clean = (Runtime(make_policy(), fusion, prepare=PREP, lead_s=0.3, localise=False) for _ in range(2))
+    frames = [fault for *fault, n in runs for _ in range(n)]
+    frames += [(None, None, None)] * (max(REANCHOR_READINGS, len(frames) + 1) + K + COMPARED_FRAMES)
+    limit = CarLimits().max_curvature
+    for i, (scan_fault, odometry_fault, gps_fault) in enumerate(frames):
+        t = 0.1 * i
         scan = _scan(rng, 500)
-        seen = scan if scan_fault is None else _faulty_scan(scan, scan_fault)
-        if accepted is None and odometry_fault in ("repeated time", "time back"):
-            odometry_fault = None  # no time before it to repeat or go back from
-        odometry = (Odometry(t, 10.0, 0.01) if odometry_fault is None
-                    else _faulty_odometry(t, t if accepted is None else accepted, odometry_fault))
-        assert math.isfinite(faulty.step(seen, odometry))
-        harmless = scan_fault in (None, "float64", "duplicated", "empty") and odometry_fault is None  # a blackout is no bad input
-        assert bool(faulty.last.degraded) != harmless
-        if odometry_fault not in ("repeated time", "time back", "nan time"):
-            accepted = t
-        t += 0.1
-    for _ in range(3):  # good frames again: the instantaneous command is the clean runtime's at once
-        scan = _scan(rng, 500)
-        u = faulty.step(scan, Odometry(t, 10.0, 0.01))
-        assert math.isfinite(u) and faulty.last.degraded == ()
-        if fusion == "none":
-            assert u == clean.step(scan, Odometry(t, 10.0, 0.01))
-        t += 0.1
+        odometry = Odometry(t, SPEED, YAW_RATE)
+        gps = None
+        if route is not None:
+            lat, lon = proj.to_latlon(np.array(-100.0 + SPEED * t), np.array(0.0))
+            gps = GpsFix(float(lat), float(lon), 0.0)
+        if faulty.odometry.t is None and odometry_fault in ("repeated time", "time back"):
+            odometry_fault = None  # no time before it to repeat or go back to
+        taken_t = t if faulty.odometry.t is None else faulty.odometry.t - faulty.clock_offset  # on the sensor's clock
+        taken = faulty._speed_gate.reference  # the speed a jump is judged against, if any
+        placed = faulty._gps_gate.reference  # the fix a far one is judged against, if any
+        u = faulty.step(scan if scan_fault is None else _faulty_scan(scan, scan_fault),
+                        odometry if odometry_fault is None else _faulty_odometry(t, taken_t, odometry_fault),
+                        gps if gps_fault is None or route is None else _faulty_gps(gps, gps_fault, i, proj), route)
+        info = faulty.last
+        assert math.isfinite(u) and abs(u) <= limit and u == info.command
+        assert len(info.inputs) == len(info.degraded) and set(info.failed) <= set(info.inputs)
+        marks = {MARKS.get(f) for f in (scan_fault, odometry_fault, gps_fault if route else None)} - {None}
+        if "time" in marks:  # the frame's odometry is not read at all
+            marks -= {"speed", "yaw_rate"}
+        if odometry_fault == "speed jump" and (taken is None or taken[0] != SPEED):
+            marks -= {"speed"}  # nothing to judge it by, or the jump itself was taken (the first speed)
+        if gps_fault == "far fix" and placed is None:
+            marks -= {"gps"}  # the first fix: nothing to judge it by
+        assert marks <= set(info.inputs), (marks, info.degraded)
+        v = clean.step(scan, odometry, gps, route)
+        if i >= len(frames) - COMPARED_FRAMES:  # the faults forgotten
+            assert info.degraded == () and info.failed == ()
+            assert u == pytest.approx(v, rel=1e-6, abs=1e-12)
+            assert info.control == pytest.approx(clean.last.control, rel=1e-6, abs=1e-12)
+
+
+@settings(max_examples=150, deadline=None)
+@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential"]))
+def test_any_sequence_of_sensor_faults_gives_bounded_commands_and_is_forgotten_lidar_only(runs, fusion):
+    _drive_through_faults(lambda: StandIn(steer=1.0), runs, fusion)
+
+
+@settings(max_examples=150, deadline=None)
+@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential"]))
+def test_any_sequence_of_sensor_faults_gives_bounded_commands_and_is_forgotten_navigation(straight_route, runs, fusion):
+    route, proj = straight_route
+    _drive_through_faults(lambda: StandIn(uses_map=True, steer=1.0), runs, fusion, route, proj)

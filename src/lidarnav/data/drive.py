@@ -13,9 +13,12 @@ A drive is a folder::
     maneuvers.txt                     optional: one label per frame, one of MANEUVERS
 
 Real cars and the simulator write the same layout; `DriveWriter` writes it and `Drive` reads it,
-including real KITTI raw drives where parts (scans, OXTS) are missing. A bad frame (missing or
-truncated scan, no points, non-finite values, missing or short OXTS line) is recorded in
-`Drive.bad_frames` and skipped by `Drive.frames`; it never stops a long run.
+including real KITTI raw drives where parts (scans, OXTS) are missing. A bad frame (missing,
+unreadable or truncated scan, no points, non-finite values or corrupt returns beyond
+CORRUPT_RANGE_M, missing or unreadable OXTS file, a line short of fields or with text for a
+number) is recorded in `Drive.bad_frames` and skipped by `Drive.frames`; it never stops a long
+run. A malformed file of the whole drive (timestamps, maneuvers, route) is a DriveError naming
+the file and the line.
 """
 
 from __future__ import annotations
@@ -42,6 +45,11 @@ OXTS_DTYPE = np.dtype([(name, np.float64) for name in OXTS_FIELDS])
 MANEUVERS = ("lane_stable", "turn", "junk")
 POINT_BYTES = 16  # float32 x y z reflectance
 STAMP_CHARS = len("2011-09-26 13:02:25.964389445")
+
+# The HDL-64E ranges to 120 m (datasheet); its returns near that range scatter a few centimetres
+# beyond it (range noise), so the cut lies well past it: no genuine return lies beyond, while a
+# corrupt one (a point 1,000 km out) does. The runtime drops such returns (deploy.runtime.clean_scan).
+CORRUPT_RANGE_M = 200.0
 
 SCAN_DIR = Path("velodyne_points")
 OXTS_DIR = Path("oxts")
@@ -74,7 +82,8 @@ class Frame:
 
 
 def parse_timestamps(text: str) -> np.ndarray:
-    """KITTI timestamp lines -> float64 seconds since the epoch.
+    """KITTI timestamp lines -> float64 seconds since the epoch; DriveError naming the first
+    malformed line (1-based).
 
     An unterminated last line counts only if it is a whole stamp, so a line that a killed writer
     left half written is ignored.
@@ -82,11 +91,14 @@ def parse_timestamps(text: str) -> np.ndarray:
     lines = text.split("\n")
     if len(lines[-1].strip()) != STAMP_CHARS:
         lines.pop()
-    try:
-        ns = np.array([np.datetime64(line.strip().replace(" ", "T"), "ns") for line in lines if line.strip()])
-    except ValueError as err:
-        raise DriveError(f"malformed timestamp line: {err}") from None
-    return (ns.astype(np.int64) * 1e-9).astype(np.float64) if len(ns) else np.zeros(0)
+    ns = []
+    for number, line in enumerate(lines, 1):
+        if line.strip():
+            try:
+                ns.append(np.datetime64(line.strip().replace(" ", "T"), "ns"))
+            except ValueError as err:
+                raise DriveError(f"malformed timestamp line {number}: {err}") from None
+    return (np.array(ns).astype(np.int64) * 1e-9).astype(np.float64) if ns else np.zeros(0)
 
 
 def format_timestamp(seconds: float) -> str:
@@ -95,26 +107,54 @@ def format_timestamp(seconds: float) -> str:
     return str(ns).replace("T", " ")
 
 
+def _unreadable(err: OSError | UnicodeDecodeError) -> str:
+    """Why a file cannot be read as text, without its path (the caller names the file)."""
+    return f"cannot be read as text ({getattr(err, 'strerror', None) or err})"
+
+
+def _read_text(path: Path) -> str:
+    """A text file of a drive; DriveError naming it if it cannot be read or is not text."""
+    try:
+        return path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise DriveError(f"{path}: {_unreadable(err)}") from None
+
+
 def _read_timestamps(path: Path) -> np.ndarray | None:
-    return parse_timestamps(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    text = _read_text(path)
+    try:
+        return parse_timestamps(text)
+    except DriveError as err:
+        raise DriveError(f"{path}: {err}") from None
 
 
 # ---------------------------------------------------------------------------- reading
 
 
 def read_scan(path: Path, index: int = -1) -> np.ndarray:
-    """Read one KITTI .bin scan as float32 [N, 4]; raise BadFrameError if it is unusable."""
+    """Read one KITTI .bin scan as float32 [N, 4]; raise BadFrameError (naming the file and the
+    frame) if it is unusable: missing, unreadable, truncated, empty, with non-finite points or
+    with corrupt returns beyond CORRUPT_RANGE_M."""
     if not path.exists():
         raise BadFrameError(index, f"scan file {path.name} missing")
-    size = path.stat().st_size
-    if size % POINT_BYTES:
-        raise BadFrameError(index, f"scan {path.name} truncated ({size} bytes, not a multiple of {POINT_BYTES})")
-    if size == 0:
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise BadFrameError(index, f"scan {path.name} cannot be read ({err.strerror or err})") from None
+    if len(data) % POINT_BYTES:
+        raise BadFrameError(index, f"scan {path.name} truncated ({len(data)} bytes, not a multiple of {POINT_BYTES})")
+    if not data:
         raise BadFrameError(index, f"scan {path.name} has no points")
-    scan = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+    scan = np.frombuffer(data, dtype=np.float32).reshape(-1, 4).copy()
     if not np.isfinite(scan).all():
         bad = int((~np.isfinite(scan).all(axis=1)).sum())
         raise BadFrameError(index, f"scan {path.name} has {bad} non-finite points")
+    with np.errstate(over="ignore"):  # a huge coordinate squares to inf: beyond the range
+        far = int(((scan[:, :3].astype(np.float64) ** 2).sum(axis=1) > CORRUPT_RANGE_M ** 2).sum())
+    if far:
+        raise BadFrameError(index, f"scan {path.name} has {far} corrupt returns beyond {CORRUPT_RANGE_M:g} m")
     return scan
 
 
@@ -225,7 +265,14 @@ class Drive:
         path = self._oxts_dir / f"{i:010d}.txt"
         if not path.exists():
             raise BadFrameError(i, f"OXTS file {path.name} missing")
-        return parse_oxts_line(path.read_text(), i)
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as err:
+            raise BadFrameError(i, f"OXTS file {path.name} {_unreadable(err)}") from None
+        try:
+            return parse_oxts_line(text, i)
+        except BadFrameError as err:
+            raise BadFrameError(i, f"OXTS file {path.name}: {err.reason}") from None
 
     def scan(self, i: int) -> np.ndarray:
         """The scan of frame i as float32 [N, 4]; BadFrameError if it is missing or corrupt."""
@@ -279,7 +326,7 @@ class Drive:
         path = self.path / "maneuvers.txt"
         if not path.exists():
             return None
-        labels = path.read_text().split("\n")[:-1][: len(self)]
+        labels = _read_text(path).split("\n")[:-1][: len(self)]
         unknown = sorted(set(labels) - set(MANEUVERS))
         if unknown:
             raise DriveError(f"{path}: unknown maneuver labels {unknown}; expected {MANEUVERS}")

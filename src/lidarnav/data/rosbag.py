@@ -14,6 +14,10 @@ are interpolated linearly (held at the ends) to each scan's header time and writ
 Fields no topic provides are NaN (velacc, navstat, numsats and the GPS modes always are). Scan
 intensities are divided by `intensity_scale` so that they land in KITTI's [0, 1] reflectance
 range (255 for Velodyne drivers that publish 0..255); non-finite points are dropped.
+
+A message that cannot be read (it does not deserialize, or a point cloud whose layout does not
+fit its data) is skipped and logged with the bag, the topic, its number on the topic and its
+time; a skipped point cloud is no frame of the drive. It never stops a conversion.
 """
 
 from __future__ import annotations
@@ -53,7 +57,8 @@ def _stamp_ns(msg: object, fallback: int) -> int:
 
 
 def pointcloud2_to_array(msg: object, intensity_scale: float = 1.0) -> np.ndarray:
-    """A sensor_msgs/PointCloud2 -> float32 [N, 4] x y z reflectance (0 where it has no intensity)."""
+    """A sensor_msgs/PointCloud2 -> float32 [N, 4] x y z reflectance (0 where it has no intensity);
+    ValueError when its fields or its layout do not fit its data."""
     fields = {f.name: f for f in msg.fields}
     missing = [name for name in "xyz" if name not in fields]
     if missing:
@@ -61,6 +66,14 @@ def pointcloud2_to_array(msg: object, intensity_scale: float = 1.0) -> np.ndarra
     intensity = next((fields[n] for n in _INTENSITY_NAMES if n in fields), None)
     order = ">" if msg.is_bigendian else "<"
     wanted = [fields[n] for n in "xyz"] + ([intensity] if intensity else [])
+    unknown = {f.name: f.datatype for f in wanted if f.datatype not in _POINT_TYPES}
+    if unknown:
+        raise ValueError(f"PointCloud2 fields of unknown datatype {unknown}; known: {sorted(_POINT_TYPES)}")
+    beyond = [f.name for f in wanted if f.offset + np.dtype(_POINT_TYPES[f.datatype]).itemsize > msg.point_step]
+    if beyond or msg.width * msg.point_step > msg.row_step or len(msg.data) < msg.height * msg.row_step:
+        raise ValueError(f"PointCloud2 layout does not fit its data: {msg.height} x {msg.width} points of "
+                         f"{msg.point_step} bytes in rows of {msg.row_step}, {len(msg.data)} bytes"
+                         + (f", fields {beyond} past the point" if beyond else ""))
     dtype = np.dtype(
         {
             "names": [f.name for f in wanted],
@@ -69,7 +82,8 @@ def pointcloud2_to_array(msg: object, intensity_scale: float = 1.0) -> np.ndarra
             "itemsize": msg.point_step,
         }
     )
-    rows = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step].tobytes(), dtype=dtype)
+    data = np.asarray(msg.data, dtype=np.uint8)[: msg.height * msg.row_step]
+    rows = np.frombuffer(data.reshape(msg.height, msg.row_step)[:, : msg.width * msg.point_step].tobytes(), dtype=dtype)
     out = np.zeros((len(rows), 4), dtype=np.float32)
     for col, f in enumerate(wanted):
         out[:, col] = rows[f.name]
@@ -84,8 +98,23 @@ def _quat_to_rpy(x: np.ndarray, y: np.ndarray, z: np.ndarray, w: np.ndarray) -> 
     return roll, pitch, yaw
 
 
-def _read_topic(reader: object, topic: str | None, fields: dict) -> dict[str, np.ndarray] | None:
-    """Time series of one topic: {'t': ns, name: values} with `fields` name -> getter(msg)."""
+def _unreadable() -> tuple[type[Exception], ...]:
+    """What reading one message may raise when it is malformed: the reader's and the serde's
+    errors, and a message without the fields its type promises or with values that are no numbers."""
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.serde import SerdeError
+
+    return AnyReaderError, SerdeError, AttributeError, TypeError, ValueError
+
+
+def _skip(bag: Path, topic: str, number: int, t: int, reason: object) -> None:
+    """Report a message that cannot be read (module docstring)."""
+    log.warning("%s: skipping message %d on %s (bag time %d ns): %s", bag, number, topic, t, reason)
+
+
+def _read_topic(reader: object, topic: str | None, fields: dict, bag: Path) -> dict[str, np.ndarray] | None:
+    """Time series of one topic: {'t': ns, name: values} with `fields` name -> getter(msg);
+    messages that cannot be read are skipped (`_skip`)."""
     if topic is None:
         return None
     conns = [c for c in reader.connections if c.topic == topic]
@@ -93,11 +122,15 @@ def _read_topic(reader: object, topic: str | None, fields: dict) -> dict[str, np
         log.warning("bag has no topic %s; its OXTS fields stay NaN", topic)
         return None
     series: dict[str, list] = {"t": [], **{name: [] for name in fields}}
-    for conn, t, raw in reader.messages(connections=conns):
-        msg = reader.deserialize(raw, conn.msgtype)
-        series["t"].append(_stamp_ns(msg, t))
-        for name, get in fields.items():
-            series[name].append(get(msg))
+    for number, (conn, t, raw) in enumerate(reader.messages(connections=conns)):
+        try:
+            msg = reader.deserialize(raw, conn.msgtype)
+            row = [_stamp_ns(msg, t)] + [float(get(msg)) for get in fields.values()]
+        except _unreadable() as err:
+            _skip(bag, topic, number, t, err)
+            continue
+        for name, value in zip(series, row):
+            series[name].append(value)
     if not series["t"]:
         log.warning("topic %s has no messages; its OXTS fields stay NaN", topic)
         return None
@@ -131,17 +164,17 @@ def bag_to_drive(
         gps = _read_topic(reader, topics.gps, {
             "lat": lambda m: m.latitude, "lon": lambda m: m.longitude, "alt": lambda m: m.altitude,
             "posacc": lambda m: np.sqrt(max(m.position_covariance[0], m.position_covariance[4])),
-        })  # fmt: skip
+        }, bag)  # fmt: skip
         odom = _read_topic(reader, topics.odometry, {
             **{q: (lambda m, q=q: getattr(m.pose.pose.orientation, q)) for q in "xyzw"},
             "vf": lambda m: m.twist.twist.linear.x, "vl": lambda m: m.twist.twist.linear.y,
             "vu": lambda m: m.twist.twist.linear.z, "wx": lambda m: m.twist.twist.angular.x,
             "wy": lambda m: m.twist.twist.angular.y, "wz": lambda m: m.twist.twist.angular.z,
-        })  # fmt: skip
+        }, bag)  # fmt: skip
         imu = _read_topic(reader, topics.imu, {
             **{f"a{a}": (lambda m, a=a: getattr(m.linear_acceleration, a)) for a in "xyz"},
             **{f"w{a}": (lambda m, a=a: getattr(m.angular_velocity, a)) for a in "xyz"},
-        })  # fmt: skip
+        }, bag)  # fmt: skip
         if odom is not None:
             rpy = _quat_to_rpy(odom["x"], odom["y"], odom["z"], odom["w"])
             odom.update(zip(("roll", "pitch", "yaw"), (np.unwrap(a) for a in rpy)))
@@ -151,9 +184,17 @@ def bag_to_drive(
             raise ValueError(f"{bag} has no point cloud topic {topics.points!r}; topics: {sorted(reader.topics)}")
         writer = DriveWriter(out)
         count = sum(c.msgcount for c in conns)
-        for conn, t, raw in tqdm(reader.messages(connections=conns), total=count, desc=f"convert {bag.name}", unit="scan"):
-            msg = reader.deserialize(raw, conn.msgtype)
-            stamp = _stamp_ns(msg, t)
+        skipped = 0
+        messages = reader.messages(connections=conns)
+        for number, (conn, t, raw) in enumerate(tqdm(messages, total=count, desc=f"convert {bag.name}", unit="scan")):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+                stamp = _stamp_ns(msg, t)
+                scan = pointcloud2_to_array(msg, intensity_scale)
+            except _unreadable() as err:
+                _skip(bag, topics.points, number, t, err)
+                skipped += 1
+                continue
             ts = np.array([stamp], dtype=np.int64)
             rec = np.full(1, np.nan, dtype=OXTS_DTYPE)
             for name in ("lat", "lon", "alt", "posacc"):
@@ -168,7 +209,10 @@ def bag_to_drive(
             for axis, vehicle in zip("xyz", "flu"):
                 rec[f"a{axis}"] = rec[f"a{vehicle}"] = _interp(imu, f"a{axis}", ts)
                 rec[f"w{axis}"] = rec[f"w{vehicle}"] = _interp(imu if imu is not None else odom, f"w{axis}", ts)
-            writer.write_frame(pointcloud2_to_array(msg, intensity_scale), rec[0], stamp * 1e-9)
+            writer.write_frame(scan, rec[0], stamp * 1e-9)
+    if skipped:
+        log.warning("%s: %d of %d point clouds skipped (unreadable); %d frames written",
+                    bag, skipped, count, len(writer))
     return Drive(out)
 
 

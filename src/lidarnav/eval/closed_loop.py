@@ -1,15 +1,16 @@
 """Closed-loop evaluation: the simulator's world, LiDAR, car and sensors drive a controller.
 
 Each frame (10 Hz) the car's sensors are read as on a real car: the LiDAR scan (with a failure
-injected by travelled distance, `sim.faults`), wheel speed, the IMU yaw rate and the coarse
-GPS/INS fix of the OXTS packet. The controller turns them into a curvature command; the car's
-speed follows the route's curvature speed profile (the policy steers only, as in the paper).
-The safety driver watches the car: when it is more than `max_offset` m from the lane centre or
-heads off by more than `max_heading` (metrics.needs_intervention), it puts the car back on the
-centre line, aligned with the lane and its wheels turned to the lane's curvature (as a driver hands
-back in a bend), and resets the controller (fusion and EKF), telling it how far
-the car was moved, as a real car's odometry logs the takeover drive (the map localiser carries
-its estimate along); driving goes on (or the episode ends, for recovery trials).
+injected by travelled distance, `sim.faults`), wheel speed and time stamp (with an odometry
+failure injected likewise, when asked), the IMU yaw rate and the coarse GPS/INS fix of the OXTS
+packet. The controller turns them into a curvature command; the car's speed follows the route's
+curvature speed profile (the policy steers only, as in the paper). The safety driver watches the
+car: when it is more than `max_offset` m from the lane centre or heads off by more than
+`max_heading` (metrics.needs_intervention), it puts the car back on the centre line, aligned
+with the lane and its wheels turned to the lane's curvature (as a driver hands back in a bend),
+and resets the controller (fusion and EKF), telling it how far the car was moved, as a real
+car's odometry logs the takeover drive (the map localiser carries its estimate along); driving
+goes on (or the episode ends, for recovery trials).
 
 Controllers: `PolicyController` wraps the deployment `Runtime` and sees only the sensors.
 `ExpertReference` is the simulator's own pure-pursuit expert steering from the true pose and the
@@ -31,7 +32,7 @@ from lidarnav.data.routemap import MapConfig, RouteMapper
 from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
 from lidarnav.eval import metrics
 from lidarnav.sim.expert import DriverParams, ExpertDriver
-from lidarnav.sim.faults import FaultConfig, FaultInjector
+from lidarnav.sim.faults import FaultConfig, FaultInjector, OdometryFaultConfig, OdometryFaultInjector
 from lidarnav.sim.lanepath import LanePath
 from lidarnav.sim.lidar import LidarConfig, LidarSensor
 from lidarnav.sim.sensors import GPS_SIGMA_M, CoarseGps, OxtsSensor, WheelOdometry
@@ -186,8 +187,8 @@ class Town:
 
 @dataclass(frozen=True)
 class LoopConfig:
-    """Safety-driver thresholds, failures, the car, the speed profile and the GPS error (m per
-    axis, sensors.CoarseGps) of the closed loop."""
+    """Safety-driver thresholds, failures (LiDAR, and odometry: none unless asked), the car, the
+    speed profile and the GPS error (m per axis, sensors.CoarseGps) of the closed loop."""
 
     faults: FaultConfig | None = FaultConfig()
     max_offset: float = metrics.MAX_OFFSET
@@ -198,6 +199,7 @@ class LoopConfig:
     speed: DriverParams = DriverParams()  # speed profile only (cruise, lateral-acceleration limit)
     map: MapConfig = MapConfig()
     gps_sigma: float = GPS_SIGMA_M
+    odometry_faults: OdometryFaultConfig | None = None
 
 
 @dataclass
@@ -206,11 +208,16 @@ class Episode:
 
     Arrays [F]: t, x, y (rear axle, m), s (route position, m), offset (m, left +), heading_error
     (rad), distance (travelled, m), curvature (command driven, 1/m), policy (the policy's fused
-    command: the curvature when it steers, its own when it rides beside the driver (Shadow); NaN
-    for the reference), prediction (x_0 of the policy; NaN
-    for the reference), variance (of x_0; NaN without one), fusion_age (m: how far back the fused
-    predictions were made, `Fused.age_m`; NaN for the reference), latency (controller's s), fault
-    (failure kind or ""). interventions: (t, s, x, y) each. wall_s: wall time of the loop.
+    command within the car's curvature limit, `StepInfo.command`: the curvature when it steers,
+    its own when it rides beside the driver (Shadow); NaN for the reference), prediction (x_0 of
+    the policy; NaN for the reference), variance (of x_0; NaN without one), fusion_age (m: how
+    far back the fused predictions were made, `Fused.age_m`; NaN for the reference), latency
+    (controller's s), fault (the LiDAR and odometry failure kinds active, "+"-joined, or "").
+    interventions: (t, s, x, y) each. wall_s: wall time of the loop.
+    degraded [F]: the inputs the runtime dropped or replaced that frame, "+"-joined in the order
+    it said them, each once (`StepInfo.inputs`, e.g. "returns+speed"; "" for none and for the
+    reference); failed [F]: likewise the odometry inputs predicted past the runtime's bound
+    (`StepInfo.failed`).
     """
 
     controller: str
@@ -231,6 +238,8 @@ class Episode:
     interventions: list[tuple[float, float, float, float]]
     wall_s: float
     junctions: list[tuple[float, float, int]] = field(default_factory=list)  # (s, turn, node)
+    degraded: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
 
     @property
     def distance_m(self) -> float:
@@ -254,8 +263,8 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
     end). `seed` fixes all sensor noise and the failures: the same arguments give the same run."""
     if distance_m is None and duration_s is None:
         raise ValueError("give distance_m or duration_s")
-    rng_speed, rng_imu, rng_gps, rng_wheel, rng_lidar, rng_fault = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(6))
+    rng_speed, rng_imu, rng_gps, rng_wheel, rng_lidar, rng_fault, rng_odometry_fault = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7))  # the first six as before
     params = config.vehicle
     speed_driver = ExpertDriver(path, rng_speed, config.speed)  # its speed profile only
     speed_driver.s = start_s
@@ -265,13 +274,15 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
     ins = OxtsSensor(town.network.projection, rng_imu, gps=CoarseGps(rng_gps, sigma=config.gps_sigma))
     wheel = WheelOdometry(rng_wheel)
     faults = FaultInjector(config.faults, int(rng_fault.integers(2**31))) if config.faults else None
+    odometry_faults = (OdometryFaultInjector(config.odometry_faults, int(rng_odometry_fault.integers(2**31)))
+                       if config.odometry_faults else None)
     controller.begin(town.route_mapper(path, config.map), path)
     end_s = min(start_s + (distance_m if distance_m is not None else math.inf),
                 path.length - config.speed.max_lookahead)
     t_end = math.inf if duration_s is None else duration_s
     rows: dict[str, list] = {k: [] for k in ("t", "x", "y", "s", "offset", "heading_error", "distance",
                                              "curvature", "policy", "prediction", "variance", "fusion_age", "latency",
-                                             "fault")}
+                                             "fault", "degraded", "failed")}
     interventions: list[tuple[float, float, float, float]] = []
     progress, stable_since = start_s, None
     wall = time.perf_counter()
@@ -300,7 +311,11 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         if faults is not None:
             scan, fault = faults.apply(scan, state.distance)
         packet = ins.packet(state, z=pose[2], roll=pose[5], pitch=pose[4])
-        frame = Frame(state.t, scan, Odometry(state.t, wheel.measure(state.speed), float(packet["wz"])),
+        stamp, wheel_speed, odometry_fault = state.t, wheel.measure(state.speed), None
+        if odometry_faults is not None:
+            stamp, wheel_speed, odometry_fault = odometry_faults.apply(stamp, wheel_speed, state.distance)
+        fault = "+".join(k for k in (fault, odometry_fault) if k) or None
+        frame = Frame(state.t, scan, Odometry(stamp, wheel_speed, float(packet["wz"])),
                       GpsFix(float(packet["lat"]), float(packet["lon"]), float(packet["yaw"])), state)
         tic = time.perf_counter()
         kappa = controller.control(frame)
@@ -309,24 +324,27 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         for key, value in (("t", state.t), ("x", state.x), ("y", state.y), ("s", progress),
                            ("offset", offset), ("heading_error", heading_error),
                            ("distance", state.distance), ("curvature", kappa),
-                           ("policy", info.control if info else math.nan),
+                           ("policy", info.command if info else math.nan),
                            ("prediction", info.prediction[0] if info else math.nan),
                            ("variance", info.variance[0] if info else math.nan),
                            ("fusion_age", info.fusion_age_m if info else math.nan),
-                           ("latency", info.latency_s if info else latency), ("fault", fault or "")):
+                           ("latency", info.latency_s if info else latency), ("fault", fault or ""),
+                           ("degraded", "+".join(dict.fromkeys(info.inputs)) if info else ""),
+                           ("failed", "+".join(info.failed) if info else "")):
             rows[key].append(value)
         if config.stop_when_stable and stable_since is not None and state.t - stable_since >= metrics.STABLE_HOLD - 1e-9:
             break  # metrics.recovery_time sees the hold in the record
         car.step(kappa, speed)
     wall = time.perf_counter() - wall
-    arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k != "fault"}
+    arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k not in ("fault", "degraded", "failed")}
     junctions = [(j.s, j.turn, j.node) for j in path.junctions if start_s <= j.s <= progress]
     return Episode(controller.label, fault=rows["fault"], interventions=interventions, wall_s=wall,
-                   junctions=junctions, **arrays)
+                   junctions=junctions, degraded=rows["degraded"], failed=rows["failed"], **arrays)
 
 
 def episode_metrics(ep: Episode) -> dict[str, float]:
-    """The lane-keeping figures of an episode (metrics.py definitions)."""
+    """The lane-keeping figures of an episode (metrics.py definitions), and how many of its frames
+    the runtime degraded (`Episode.degraded`) and had its odometry failed in (`Episode.failed`)."""
     mean_off, max_off = metrics.offset_stats(ep.offset)
     after_reset = {round(t, 6) for t, *_ in ep.interventions}
     valid = np.array([round(t, 6) not in after_reset for t in ep.t[1:]], dtype=bool)
@@ -340,4 +358,6 @@ def episode_metrics(ep: Episode) -> dict[str, float]:
         "smoothness": metrics.curvature_smoothness(ep.curvature, valid),
         "realtime_factor": ep.realtime_factor,
         "latency_ms_median": float(np.median(ep.latency) * 1000) if len(ep.latency) else math.nan,
+        "degraded_frames": sum(map(bool, ep.degraded)),
+        "failed_frames": sum(map(bool, ep.failed)),
     }

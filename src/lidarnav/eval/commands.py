@@ -34,7 +34,7 @@ from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, seed_range, s
 from lidarnav.data.osm import read_osm
 from lidarnav.files import json_safe, write_json
 from lidarnav.models.checkpoint import load_policy, resolve_checkpoint
-from lidarnav.sim.faults import FAULT_KINDS, FaultConfig
+from lidarnav.sim.faults import FAULT_KINDS, FaultConfig, OdometryFaultConfig
 from lidarnav.sim.lidar import LidarConfig
 from lidarnav.sim.splits import OSM_DIR_ENV, REAL_TOWNS, SPLITS, split_towns
 from lidarnav.sim.sensors import GPS_SIGMA_M
@@ -374,7 +374,8 @@ def _drive_towns(args: argparse.Namespace) -> int:
     for s in scenarios:  # recovery ignores the failure setting: run it once
         if s.name not in seen:
             seen.add(s.name)
-            unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma)))
+            unique.append(replace(s, loop=replace(s.loop, gps_sigma=args.gps_sigma,
+                                                  odometry_faults=OdometryFaultConfig() if args.odometry_faults else None)))
     # a town named is refused for a suite it cannot hold; a split's town is left out of it, said so
     unique, left_out = held_scenarios(unique, strict=not args.split)
     for line in left_out:
@@ -472,6 +473,11 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
                    help="frames each LiDAR failure lasts (default %(default)s)")
     p.add_argument("--failure-kinds", nargs="+", choices=FAULT_KINDS, default=list(FAULT_KINDS), metavar="KIND",
                    help=f"the failures drawn from ({', '.join(FAULT_KINDS)}; default all)")
+    p.add_argument("--odometry-faults", action="store_true",
+                   help=f"also fail the odometry every {OdometryFaultConfig.every_m:g} m, half-way between the LiDAR "
+                        f"failures, for {OdometryFaultConfig.frames} frames: a dropped wheel speed, a time stamp "
+                        f"{OdometryFaultConfig.clock_step_s:g} s early or a speed {OdometryFaultConfig.spike_factor:g} "
+                        "times too high")
     p.add_argument("--seeds", type=_seeds, default=3, metavar="N|A-B",
                    help="seeds per scenario: N for seeds 0 to N-1, A-B for seeds A to B (default %(default)s)")
     p.add_argument("--gps-sigma", type=float, default=GPS_SIGMA_M, metavar="M",

@@ -65,9 +65,18 @@ def _groups(results: list[dict], suite: str, keys: tuple[str, ...]) -> dict[tupl
     return dict(out)
 
 
+def _degraded(m: list[dict]) -> str:
+    """Frames per run in which the runtime dropped or replaced an input (mean +- std over the runs),
+    and, where there were any, the frames in which its odometry failed, over all the runs; `n/a`
+    for records from before the runtime counted them."""
+    degraded = [x.get("degraded_frames", math.nan) for x in m]
+    failed = sum(x.get("failed_frames", 0) for x in m)
+    return _fmt(degraded, 1) + (f" ({failed} odometry failed)" if failed else "")
+
+
 def lane_table(results: list[dict]) -> str:
-    """Interventions per km (pooled, bootstrap interval), offsets, smoothness and speed (mean +- std
-    over the runs) per controller and failure setting."""
+    """Interventions per km (pooled, bootstrap interval), offsets, smoothness, speed and degraded
+    frames (mean +- std over the runs) per controller and failure setting."""
     rows = []
     for (ctrl, failures), group in sorted(_groups(results, "lane", ("controller", "failures")).items()):
         m = [g["metrics"] for g in group]
@@ -76,10 +85,10 @@ def lane_table(results: list[dict]) -> str:
                      _per_km(group),
                      _fmt([x["mean_offset_m"] for x in m]), _fmt([x["max_offset_m"] for x in m]),
                      _fmt([1000 * x["smoothness"] for x in m]), _fmt([x["realtime_factor"] for x in m]),
-                     _fmt([x["latency_ms_median"] for x in m], 0)])
+                     _fmt([x["latency_ms_median"] for x in m], 0), _degraded(m)])
     return _table(["controller", "LiDAR failures", "runs", "km", "interventions / km",
                    "mean offset (m)", "max offset (m)", "roughness (1e-3 /m per frame)",
-                   "sim s / wall s", "step latency (ms)"], rows)
+                   "sim s / wall s", "step latency (ms)", "degraded frames / run"], rows)
 
 
 def recovery_table(results: list[dict]) -> str:

@@ -3,9 +3,10 @@
 The front-wheel angle delta gives the path curvature kappa = tan(delta) / wheelbase. A command
 takes effect after `latency_frames` frames (actuation latency); the wheel angle then moves
 towards it no faster than `max_steer_rate`, and kappa is clipped to +-`max_curvature`. Speed
-follows its command within the acceleration limits. Each frame is split into `substeps`; within
-one the wheel angle and the acceleration are held, so the car moves along an exact circular arc
-(exact for constant curvature whatever the step).
+follows its command (at most `max_speed`) within the acceleration limits. The limits are the
+car's (`lidarnav.car.CarLimits`), which the deployment runtime judges its sensors by. Each frame
+is split into `substeps`; within one the wheel angle and the acceleration are held, so the car
+moves along an exact circular arc (exact for constant curvature whatever the step).
 """
 
 from __future__ import annotations
@@ -16,25 +17,36 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from lidarnav.car import CarLimits
+
+_LIMITS = CarLimits()  # the defaults of the limits below
+
 
 @dataclass(frozen=True)
 class VehicleParams:
-    """Geometry and actuator limits (SI units; wheel angle in rad, rates per second)."""
+    """Geometry and actuator limits (SI units; wheel angle in rad, rates per second); `limits`
+    gives the car's limits among them as the runtime reads them."""
 
     wheelbase: float = 2.7
-    max_curvature: float = 0.2
+    max_curvature: float = _LIMITS.max_curvature
     max_steer_rate: float = 0.6  # front-wheel rad/s, about 400 deg/s at the steering wheel
-    max_accel: float = 2.0
-    max_decel: float = 4.0
+    max_accel: float = _LIMITS.max_accel
+    max_decel: float = _LIMITS.max_decel
     dt: float = 0.1  # one frame, the LiDAR's 10 Hz
     latency_frames: int = 1
     substeps: int = 10
+    max_speed: float = _LIMITS.max_speed
 
     def __post_init__(self) -> None:
         positive = (self.wheelbase, self.max_curvature, self.max_steer_rate, self.max_accel,
-                    self.max_decel, self.dt)
+                    self.max_decel, self.dt, self.max_speed)
         if not all(v > 0 for v in positive) or self.latency_frames < 0 or self.substeps < 1:
             raise ValueError(f"invalid vehicle parameters: {self}")
+
+    @property
+    def limits(self) -> CarLimits:
+        """The car's speed, curvature and acceleration limits."""
+        return CarLimits(self.max_speed, self.max_curvature, self.max_accel, self.max_decel)
 
 
 @dataclass(frozen=True)
@@ -101,7 +113,7 @@ class Vehicle:
         if not (math.isfinite(curvature) and math.isfinite(speed)):
             raise ValueError(f"non-finite command ({curvature}, {speed})")
         p = self.params
-        self._pending.append((self._clip_curvature(curvature), max(speed, 0.0)))
+        self._pending.append((self._clip_curvature(curvature), min(max(speed, 0.0), p.max_speed)))
         kappa_cmd, v_cmd = self._pending.popleft()
         delta_cmd = math.atan(kappa_cmd * p.wheelbase)
         h = p.dt / p.substeps
