@@ -341,6 +341,14 @@ def _prepare_command(args: argparse.Namespace) -> int:
         shard_size=args.shard_size,
         localise=args.localise,
     )
+    if args.osm:
+        from lidarnav.data.mapmatch import complete_drives
+
+        try:
+            for report in complete_drives(args.drives, args.osm):
+                print(report)
+        except (ValueError, OSError) as e:  # MapMatchError and DriveError are ValueErrors
+            raise SystemExit(f"lidarnav prepare: error: {e}") from None
     summary = prepare(args.drives, args.out, config, maps_from=args.maps_from)
     bad = sum(len(v) for v in summary["bad_frames"].values())
     print(f"{summary['samples']} samples in {args.out} ({summary['shards_written']} shards written, "
@@ -381,4 +389,8 @@ def add_prepare(sub: argparse._SubParsersAction) -> None:
                         "settings: the scans are not read")
     p.add_argument("--no-localise", dest="localise", action="store_false",
                    help="draw route maps at the logged GPS fix instead of the LiDAR-localised position")
+    p.add_argument("--osm", metavar="EXTRACT",
+                   help="an OSM extract (.osm, .osm.gz, .osm.bz2, .osm.pbf) to give each drive that lacks them a "
+                        "map.osm (the extract cut to its GPS track) and a route.json (the track map-matched to "
+                        "its roads) first, with a report per drive; a drive's own map and route are kept")
     p.set_defaults(func=_prepare_command)

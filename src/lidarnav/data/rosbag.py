@@ -220,6 +220,13 @@ def _bag_command(args: argparse.Namespace) -> int:
     topics = BagTopics(points=args.points, imu=args.imu or None, gps=args.gps or None, odometry=args.odometry or None)
     drive = bag_to_drive(args.bag, args.out, topics, args.intensity_scale)
     print(f"{len(drive)} frames written to {drive.path}")
+    if args.osm:
+        from lidarnav.data.mapmatch import complete_drive
+
+        try:
+            print(complete_drive(drive, args.osm))
+        except (ValueError, OSError) as e:  # MapMatchError and DriveError are ValueErrors
+            raise SystemExit(f"lidarnav bag2drive: error: {e}") from None
     return 0
 
 
@@ -234,4 +241,8 @@ def add_bag(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gps", default=defaults.gps, help="sensor_msgs/NavSatFix topic, '' for none (default %(default)s)")
     p.add_argument("--odometry", default=defaults.odometry, help="nav_msgs/Odometry topic, '' for none (default %(default)s)")
     p.add_argument("--intensity-scale", type=float, default=1.0, help="divide intensities by this (255 for 0..255 drivers)")
+    p.add_argument("--osm", metavar="EXTRACT",
+                   help="an OSM extract (.osm, .osm.gz, .osm.bz2, .osm.pbf) to give the drive a map.osm (the "
+                        "extract cut to its GPS track) and a route.json (the track map-matched to its roads), "
+                        "with a report")
     p.set_defaults(func=_bag_command)
