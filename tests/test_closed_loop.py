@@ -171,8 +171,9 @@ def test_runtime_drives_through_blackouts_and_the_report_is_written(town, path, 
             "towns": {"tiny": [r.xy.tolist() for r in town.network.roads]}}
     md = write_report(data, tmp_path / "report")
     text = md.read_text()
-    assert "stand-in" in text and "interventions / km" in text
-    assert len(list((tmp_path / "report").glob("*.png"))) == 2
+    assert "stand-in" in text and "interventions / km" in text and "![lane](lane.png)" in text
+    pngs = {p.name for p in (tmp_path / "report").glob("*.png")}
+    assert "lane.png" in pngs and sum(name.startswith("000-lane") for name in pngs) == 2
 
 
 def test_junction_tour_passes_every_junction(town):

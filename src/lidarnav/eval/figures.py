@@ -21,6 +21,7 @@ import numpy as np
 
 from lidarnav.eval import metrics
 from lidarnav.files import save_figure
+from lidarnav.train.validation import auroc
 
 
 def _pyplot():
@@ -121,7 +122,7 @@ def intersection_rates(results: list[dict], out: Path) -> Path | None:
 
 def roc_curve(scores: np.ndarray, positive: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     """False and true positive rates of `scores` (higher: more likely positive) at every threshold,
-    and the area under the curve (the probability that a positive outscores a negative, ties half)."""
+    and the area under the curve (train.validation.auroc: a positive outscores a negative, ties half)."""
     scores, positive = np.asarray(scores, dtype=np.float64), np.asarray(positive, dtype=bool)
     if positive.all() or not positive.any():
         raise ValueError("a ROC curve needs positives and negatives")
@@ -130,7 +131,7 @@ def roc_curve(scores: np.ndarray, positive: np.ndarray) -> tuple[np.ndarray, np.
     last = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1]  # the last of each run of equal scores
     tpr = np.r_[0.0, np.cumsum(p)[last] / p.sum()]
     fpr = np.r_[0.0, np.cumsum(~p)[last] / (~p).sum()]
-    return fpr, tpr, float(np.trapezoid(tpr, fpr))
+    return fpr, tpr, auroc(scores[positive], scores[~positive])
 
 
 def failure_roc(results: list[dict], out: Path) -> Path | None:

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lidarnav.eval import metrics
+from lidarnav.eval.figures import summary_figures
 from lidarnav.files import save_figure, write_atomic
 
 
@@ -328,6 +329,9 @@ def write_report(data: dict, out: str | os.PathLike) -> Path:
                 parts += [f"![recovery of {ctrl[0]}]({name})", ""]
         if suite == "intersections" and any(r.get("shadow") for r in results):
             parts += [turn_in_table(results), ""]
+    figures = summary_figures(results, out)
+    if figures:
+        parts += ["## Figures", ""] + [f"![{name}]({path.name})" for name, path in figures.items()] + [""]
     sim = sum(r["metrics"]["duration_s"] for r in results)
     wall = sum(r["wall_s"] for r in results)
     parts += [f"Closed-loop speed: {sim:.0f} simulated s in {wall:.0f} wall s "
