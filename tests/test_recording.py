@@ -85,3 +85,35 @@ def test_an_episode_recording_follows_its_trace(tmp_path):
     assert [i for i in sorted(failure) if failure[i][0]] == [4, 5]
     with pytest.raises(ValueError, match="names no episodes"):
         record_episode(tmp_path / "r.json", tmp_path / "x.rrd", episode="nothing")
+
+
+def test_an_episode_recorded_as_it_is_driven_holds_every_frame_and_equals_its_trace(tmp_path):
+    pytest.importorskip("open3d", reason="the simulator's ray caster (open3d) is not installed")
+    from lidarnav.deploy import Runtime
+    from lidarnav.eval.closed_loop import LoopConfig, PolicyController, Town, run_episode
+    from lidarnav.eval.recording import EpisodeRecorder
+    from lidarnav.sim.faults import FaultConfig
+    from lidarnav.sim.lanepath import lane_path
+    from lidarnav.sim.lidar import LidarConfig
+    from lidarnav.sim.route import random_route
+    from lidarnav.sim.town import TownSpec, write_town
+
+    town = Town.load(write_town(tmp_path / "tiny.osm", 0, "dev", TownSpec(cols=3, rows=3, houses=False)),
+                     LidarConfig(azimuth_steps=120))
+    graph = town.network.graph()
+    path = lane_path(graph, random_route(graph, np.random.default_rng(0), 200.0))
+    loop = LoopConfig(faults=FaultConfig(kinds=("blackout",), every_m=10.0, frames=3))
+    ep = run_episode(town, path, PolicyController(Runtime("lidar", "evidential"), "lidar"), seed=1, config=loop,
+                     distance_m=25.0, observers=[EpisodeRecorder(tmp_path / "e.rrd")])
+    entities = _read(tmp_path / "e.rrd")
+    assert {"/world/map/roads", "/world/map/route", "/world/car", "/world/car/scan", "/signals/command",
+            "/signals/prediction/k9", "/signals/variance/k0", "/signals/lidar_failure"} <= set(entities)
+    frames = len(ep.t)
+    assert sorted(_series(entities["/world/car/scan"], "Points3D:positions")) == list(range(frames))
+    for entity, values in (("/signals/command", ep.curvature), ("/signals/prediction/k0", ep.prediction),
+                           ("/signals/variance/k0", ep.variance)):
+        got = _series(entities[entity], "Scalars:scalars")
+        np.testing.assert_allclose([got[i][0] for i in range(frames)], values, rtol=1e-12)
+    failure = _series(entities["/signals/lidar_failure"], "Scalars:scalars")
+    assert [bool(failure[i][0]) for i in range(frames)] == [f == "blackout" for f in ep.fault]
+    assert any(f == "blackout" for f in ep.fault)

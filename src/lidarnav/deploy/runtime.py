@@ -94,6 +94,7 @@ class StepInfo:
     inputs: tuple[str, ...] = ()  # the input each `degraded` sentence is about
     failed: tuple[str, ...] = ()
     command: float = math.nan
+    route_map: np.ndarray | None = None  # the route map [2, S, S] in [0, 1] the policy was given; None without
 
 
 NO_RETURNS = np.zeros((0, 4), np.float32)
@@ -526,5 +527,6 @@ class Runtime:
         self.faults.update(set(inputs))
         self.last = StepInfo(odometry.t, est.d, len(coords), x, variance, fused.control,
                              fused.variance, fused.n, progress, time.perf_counter() - start, repeated, fused.age_m,
-                             tuple(said for _, said in notes), dropped, inputs, tuple(failed), command)
+                             tuple(said for _, said in notes), dropped, inputs, tuple(failed), command,
+                             None if maps[0] is None else maps[0][0].numpy())
         return command

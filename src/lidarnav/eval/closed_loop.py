@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol
@@ -29,7 +30,7 @@ import numpy as np
 
 from lidarnav.data.osm import RoadNetwork, read_osm
 from lidarnav.data.routemap import MapConfig, RouteMapper
-from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime
+from lidarnav.deploy.runtime import GpsFix, Odometry, Runtime, StepInfo
 from lidarnav.eval import metrics
 from lidarnav.sim.expert import DriverParams, ExpertDriver
 from lidarnav.sim.faults import FaultConfig, FaultInjector, OdometryFaultConfig, OdometryFaultInjector
@@ -202,6 +203,59 @@ class LoopConfig:
     odometry_faults: OdometryFaultConfig | None = None
 
 
+@dataclass(frozen=True)
+class Step:
+    """One frame of an episode as an observer sees it: the sensors' frame (with the simulator's
+    true state), where the car is on the route (s, offset, heading_error), the command it drove, the
+    controller's latency, the runtime's StepInfo (None for the reference), the failures injected
+    ("+"-joined, "" for none), and whether the safety driver had just stepped in."""
+
+    frame: Frame
+    s: float
+    offset: float
+    heading_error: float
+    command: float
+    latency: float
+    info: StepInfo | None
+    fault: str
+    intervened: bool
+
+
+class Observer(Protocol):
+    """Watches an episode frame by frame (`run_episode`'s observers): the episode's start (the
+    town, the lane path and the controller), every Step, and the finished Episode."""
+
+    def begin(self, town: Town, path: LanePath, controller: Controller) -> None: ...
+
+    def step(self, step: Step) -> None: ...
+
+    def end(self, episode: Episode) -> None: ...
+
+
+class _Trace:
+    """The observer whose rows make the Episode: one value per frame of each trace field."""
+
+    FIELDS = ("t", "x", "y", "s", "offset", "heading_error", "distance", "curvature", "policy", "prediction",
+              "variance", "fusion_age", "latency", "fault", "degraded", "failed")
+
+    def __init__(self) -> None:
+        self.rows: dict[str, list] = {k: [] for k in self.FIELDS}
+
+    def step(self, step: Step) -> None:
+        state, info = step.frame.truth, step.info
+        for key, value in (("t", state.t), ("x", state.x), ("y", state.y), ("s", step.s),
+                           ("offset", step.offset), ("heading_error", step.heading_error),
+                           ("distance", state.distance), ("curvature", step.command),
+                           ("policy", info.command if info else math.nan),
+                           ("prediction", info.prediction[0] if info else math.nan),
+                           ("variance", info.variance[0] if info else math.nan),
+                           ("fusion_age", info.fusion_age_m if info else math.nan),
+                           ("latency", info.latency_s if info else step.latency), ("fault", step.fault),
+                           ("degraded", "+".join(dict.fromkeys(info.inputs)) if info else ""),
+                           ("failed", "+".join(info.failed) if info else "")):
+            self.rows[key].append(value)
+
+
 @dataclass
 class Episode:
     """Per-frame record of one closed-loop run, and its interventions.
@@ -257,10 +311,13 @@ class Episode:
 
 def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
                 config: LoopConfig = LoopConfig(), start_s: float = 0.0, rotation: float = 0.0,
-                distance_m: float | None = None, duration_s: float | None = None) -> Episode:
+                distance_m: float | None = None, duration_s: float | None = None,
+                observers: Sequence[Observer] = ()) -> Episode:
     """Drive `controller` along `path` from arc length start_s, yaw rotated by `rotation` rad
     (CCW +), until `distance_m` metres of route progress or `duration_s` seconds (or the route's
-    end). `seed` fixes all sensor noise and the failures: the same arguments give the same run."""
+    end). `seed` fixes all sensor noise and the failures: the same arguments give the same run.
+    `observers` see every frame (Observer; a recording, eval.recording), after the episode's own
+    trace, which is one of them."""
     if distance_m is None and duration_s is None:
         raise ValueError("give distance_m or duration_s")
     rng_speed, rng_imu, rng_gps, rng_wheel, rng_lidar, rng_fault, rng_odometry_fault = (
@@ -277,12 +334,12 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
     odometry_faults = (OdometryFaultInjector(config.odometry_faults, int(rng_odometry_fault.integers(2**31)))
                        if config.odometry_faults else None)
     controller.begin(town.route_mapper(path, config.map), path)
+    trace = _Trace()
+    for observer in observers:
+        observer.begin(town, path, controller)
     end_s = min(start_s + (distance_m if distance_m is not None else math.inf),
                 path.length - config.speed.max_lookahead)
     t_end = math.inf if duration_s is None else duration_s
-    rows: dict[str, list] = {k: [] for k in ("t", "x", "y", "s", "offset", "heading_error", "distance",
-                                             "curvature", "policy", "prediction", "variance", "fusion_age", "latency",
-                                             "fault", "degraded", "failed")}
     interventions: list[tuple[float, float, float, float]] = []
     progress, stable_since = start_s, None
     wall = time.perf_counter()
@@ -293,7 +350,8 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         if progress >= end_s or state.t >= t_end:
             break
         heading_error = metrics.wrap_angle(state.yaw - lane_heading)
-        if metrics.needs_intervention(offset, heading_error, config.max_offset, config.max_heading):
+        intervened = metrics.needs_intervention(offset, heading_error, config.max_offset, config.max_heading)
+        if intervened:
             interventions.append((state.t, progress, state.x, state.y))
             if config.stop_on_intervention:
                 break
@@ -321,25 +379,21 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         kappa = controller.control(frame)
         latency = time.perf_counter() - tic
         info = getattr(getattr(controller, "runtime", None), "last", None)
-        for key, value in (("t", state.t), ("x", state.x), ("y", state.y), ("s", progress),
-                           ("offset", offset), ("heading_error", heading_error),
-                           ("distance", state.distance), ("curvature", kappa),
-                           ("policy", info.command if info else math.nan),
-                           ("prediction", info.prediction[0] if info else math.nan),
-                           ("variance", info.variance[0] if info else math.nan),
-                           ("fusion_age", info.fusion_age_m if info else math.nan),
-                           ("latency", info.latency_s if info else latency), ("fault", fault or ""),
-                           ("degraded", "+".join(dict.fromkeys(info.inputs)) if info else ""),
-                           ("failed", "+".join(info.failed) if info else "")):
-            rows[key].append(value)
+        step = Step(frame, progress, offset, heading_error, kappa, latency, info, fault or "", intervened)
+        for observer in (trace, *observers):
+            observer.step(step)
         if config.stop_when_stable and stable_since is not None and state.t - stable_since >= metrics.STABLE_HOLD - 1e-9:
             break  # metrics.recovery_time sees the hold in the record
         car.step(kappa, speed)
     wall = time.perf_counter() - wall
+    rows = trace.rows
     arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k not in ("fault", "degraded", "failed")}
     junctions = [(j.s, j.turn, j.node) for j in path.junctions if start_s <= j.s <= progress]
-    return Episode(controller.label, fault=rows["fault"], interventions=interventions, wall_s=wall,
-                   junctions=junctions, degraded=rows["degraded"], failed=rows["failed"], **arrays)
+    episode = Episode(controller.label, fault=rows["fault"], interventions=interventions, wall_s=wall,
+                      junctions=junctions, degraded=rows["degraded"], failed=rows["failed"], **arrays)
+    for observer in observers:
+        observer.end(episode)
+    return episode
 
 
 def episode_metrics(ep: Episode) -> dict[str, float]:

@@ -12,9 +12,14 @@ first GPS fix (a drive) or the town's frame (an episode):
                                        origin at world/car, in the car's frame; coloured by
                                        height, thinned to one point per `THIN_VOXEL_M` voxel
     world/interventions                an episode's interventions, markers where they happened
+    policy/route_map                   the route map the policy was given (a recorded episode)
     signals/...                        scalars: a drive's lookahead curvature labels, speed and
                                        yaw rate; an episode's command, prediction, variance,
                                        fusion age, offset, heading error and LiDAR failures
+
+An episode is recorded two ways: from the trace in `lidarnav drive --json` results (no scans:
+`record_episode`), or as it is driven, scans, maps and every lookahead included, by the
+`EpisodeRecorder` observer (`lidarnav drive --record DIR`, one .rrd per episode).
 
 The blueprint lays out the world view, the car's view and the signals. Thinning: a full
 HDL-64E scan has some 120k points (1.9 MB a frame); one point per 0.4 m voxel (the cpu models'
@@ -185,6 +190,68 @@ def record_episode(results: str | os.PathLike, out: str | os.PathLike, episode: 
                                                    radii=1.0, labels=["intervention"] * len(at)), static=True)
     rec.flush()
     return out
+
+
+class EpisodeRecorder:
+    """A closed-loop observer (closed_loop.Observer) that records its episode as it is driven:
+    the scan the car's LiDAR gave (in the sensor's frame, under its pose), the route map the
+    policy was given (policy/route_map: roads red, route blue), the command, each lookahead's
+    prediction and variance, the fusion age, offset, heading error, latency and the failures,
+    and the interventions where they happen. Poses are the simulator's true ones (for looking
+    at, never given to the policy)."""
+
+    def __init__(self, out: str | os.PathLike, thin_voxel: float = THIN_VOXEL_M) -> None:
+        self.out, self.thin_voxel = Path(out), thin_voxel
+
+    def begin(self, town, path, controller) -> None:
+        from lidarnav.sim.faults import FAULT_KINDS
+        from lidarnav.sim.vehicle import VehicleParams
+
+        self.rr = rr = _rerun()
+        self.rec = rr.RecordingStream(APPLICATION)
+        self.out.parent.mkdir(parents=True, exist_ok=True)
+        self.rec.save(self.out)
+        self.town, self.wheelbase, self.lidar_kinds = town, VehicleParams().wheelbase, set(FAULT_KINDS)
+        self.frame, self.path, self.interventions = 0, [], []
+        self.rec.send_blueprint(_blueprint(rr, ["command", "prediction", "variance", "fusion_age", "offset",
+                                                "heading_error", "lidar_failure"]))
+        self.rec.log("world/map/roads", rr.LineStrips3D([np.column_stack([r.xy, np.zeros(len(r.xy))]) for r in town.network.roads],
+                                                        colors=[110, 110, 110], radii=0.15), static=True)
+        self.rec.log("world/map/route", rr.LineStrips3D([np.column_stack([path.centreline, np.full(len(path.centreline), 0.05)])],
+                                                        colors=[40, 120, 255], radii=0.4), static=True)
+
+    def step(self, step) -> None:
+        rr, rec, state, info = self.rr, self.rec, step.frame.truth, step.info
+        rec.set_time("frame", sequence=self.frame)
+        rec.set_time("time", duration=float(state.t))
+        self.frame += 1
+        x, y, z, yaw, pitch, roll = self.town.world.sensor_pose(state.x, state.y, state.yaw, self.wheelbase)
+        rec.log("world/car", rr.Transform3D(translation=[x, y, z], quaternion=rpy_to_quaternion(roll, pitch, yaw)))
+        scan = thin(np.asarray(step.frame.scan, dtype=np.float32).reshape(-1, 4), self.thin_voxel)
+        rec.log("world/car/scan", rr.Points3D(scan[:, :3], colors=height_colours(scan[:, 2]), radii=0.06))
+        self.path.append([state.x, state.y, 0.1])
+        rec.log("world/path", rr.LineStrips3D([self.path], colors=[255, 200, 0], radii=0.2))
+        if step.intervened:
+            self.interventions.append([state.x, state.y, 1.0])
+            rec.log("world/interventions", rr.Points3D(self.interventions, colors=[255, 0, 0], radii=1.0))
+        rec.log("signals/command", rr.Scalars(step.command))
+        rec.log("signals/offset", rr.Scalars(step.offset))
+        rec.log("signals/heading_error", rr.Scalars(step.heading_error))
+        rec.log("signals/lidar_failure", rr.Scalars(float(bool(self.lidar_kinds & set(step.fault.split("+"))))))
+        if info is None:
+            return
+        for k, (value, var) in enumerate(zip(info.prediction, info.variance)):
+            rec.log(f"signals/prediction/k{k}", rr.Scalars(float(value)))
+            if np.isfinite(var):
+                rec.log(f"signals/variance/k{k}", rr.Scalars(float(var)))
+        rec.log("signals/fusion_age", rr.Scalars(info.fusion_age_m))
+        rec.log("signals/latency_ms", rr.Scalars(1000.0 * info.latency_s))
+        if info.route_map is not None:
+            roads, route = (np.clip(255 * c, 0, 255).astype(np.uint8) for c in info.route_map[:2])
+            rec.log("policy/route_map", rr.Image(np.stack([roads, np.zeros_like(roads), route], axis=-1)))
+
+    def end(self, episode) -> None:
+        self.rec.flush()
 
 
 def _view(args: argparse.Namespace) -> int:
