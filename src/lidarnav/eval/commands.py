@@ -29,6 +29,7 @@ from lidarnav.deploy.runtime import Runtime, stored_prepare
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
                                        run_episode)
+from lidarnav.eval.recording import EpisodeRecorder
 from lidarnav.eval.report import suite_tables, write_report
 from lidarnav.eval.scenarios import SUITES, Scenario, failure_tag, seed_range, suite_scenarios
 from lidarnav.data.osm import read_osm
@@ -178,8 +179,8 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
 class _Driver:
     """Runs jobs in one process, loading each town and checkpoint and planning each route once."""
 
-    def __init__(self, folder: Path, lidar: LidarConfig) -> None:
-        self.folder, self.lidar = folder, lidar
+    def __init__(self, folder: Path, lidar: LidarConfig, record: Path | None = None) -> None:
+        self.folder, self.lidar, self.record = folder, lidar, record
         self.towns: dict[str, Town] = {}
         self.policies: dict[str, tuple] = {}
         self.plans: dict[tuple, tuple] = {}
@@ -208,18 +209,29 @@ class _Driver:
         if sc.plan_key not in self.plans:  # once per worker: a trial's rotations and controllers share it
             self.plans[sc.plan_key] = sc.planned(town.network.graph())
         legs, census = self.plans[sc.plan_key]
-        return [episode_record(sc, run_episode(town, path, self.controller(job), sc.seed, sc.loop, start,
-                                               sc.rotation, sc.distance_m, sc.duration_s), job.fusion, job.shadow, census)
-                for path, start in (legs if job.leg is None else legs[job.leg:job.leg + 1])]
+        first = 0 if job.leg is None else job.leg
+        records = []
+        for leg, (path, start) in enumerate(legs[first:] if job.leg is None else legs[first:first + 1], first):
+            controller = self.controller(job)
+            observers = [] if self.record is None else [EpisodeRecorder(self.record / recording_name(sc, controller.label, leg, len(legs)))]
+            records.append(episode_record(sc, run_episode(town, path, controller, sc.seed, sc.loop, start, sc.rotation,
+                                                          sc.distance_m, sc.duration_s, observers), job.fusion, job.shadow, census))
+        return records
+
+
+def recording_name(sc: Scenario, controller: str, leg: int, legs: int) -> str:
+    """The file of an episode's recording: its scenario, controller and (of a tour) leg, as a file name."""
+    name = f"{sc.name}-{controller}" + (f"-leg{leg}" if legs > 1 else "")
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) + ".rrd"
 
 
 _worker: _Driver | None = None
 
 
-def _start_worker(folder: Path, lidar: LidarConfig, threads: int) -> None:
+def _start_worker(folder: Path, lidar: LidarConfig, threads: int, record: Path | None) -> None:
     global _worker
     torch.set_num_threads(threads)
-    _worker = _Driver(folder, lidar)
+    _worker = _Driver(folder, lidar, record)
 
 
 def _run_in_worker(job: Job) -> list[dict]:
@@ -257,11 +269,12 @@ def by_leg(jobs: Sequence[Job], graphs: dict) -> list[tuple[Job, float]]:
 
 
 def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: bool = True,
-             workers: int = 1, journal: Path | None = None) -> dict:
+             workers: int = 1, journal: Path | None = None, record: Path | None = None) -> dict:
     """Run the jobs, `workers` processes side by side, longest first, a tour's legs as jobs of
     their own (by_leg); results (in job order, legs in order) and towns.
 
-    Episodes are seeded, so the results do not depend on the number of workers. With a journal,
+    Episodes are seeded, so the results do not depend on the number of workers. With `record`, a
+    folder, each episode driven is also written there as a Rerun recording (EpisodeRecorder). With a journal,
     each finished job is appended to it as one JSON line, and jobs already there are not run again:
     an interrupted evaluation resumes where it stopped.
     """
@@ -291,13 +304,13 @@ def evaluate(jobs: Sequence[Job], lidar: LidarConfig = LidarConfig(), progress: 
 
         with bar:
             if workers <= 1 or len(todo) <= 1:
-                driver = _Driver(folder, lidar)
+                driver = _Driver(folder, lidar, record)
                 for key, job, _ in todo:
                     finish(key, driver.run(job))
             else:
                 threads = max(1, (os.cpu_count() or 1) // workers)
                 with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_start_worker, initargs=(folder, lidar, threads)) as pool:
+                                         initializer=_start_worker, initargs=(folder, lidar, threads, record)) as pool:
                     running = {pool.submit(_run_in_worker, job): key for key, job, _ in todo}
                     for future in as_completed(running):
                         finish(running[future], future.result())
@@ -385,7 +398,8 @@ def _drive_towns(args: argparse.Namespace) -> int:
                       {"trained": None, "gps": False, "lidar": True}[args.map_position], args.fusion_window,
                       args.shadow)
     journal = Path(str(args.json) + JOURNAL_SUFFIX) if args.json else None
-    data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal)
+    data = evaluate(jobs, LidarConfig(azimuth_steps=args.azimuth_steps), workers=args.workers, journal=journal,
+                    record=Path(args.record) if args.record else None)
     data["left_out"] = left_out
     if args.json:
         write_json(Path(args.json), json_safe(data), indent=None)
@@ -491,6 +505,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
                    help=f"write all results here; finished runs are kept in PATH{JOURNAL_SUFFIX} "
                         "until then, and a rerun with the same PATH resumes from them")
     p.add_argument("--report", metavar="DIR", help="also write the report folder")
+    p.add_argument("--record", metavar="DIR",
+                   help="also write each episode driven as a Rerun recording, DIR/<scenario>-<controller>.rrd "
+                        "(scans, route maps, every lookahead; `rerun FILE.rrd` shows it)")
     p.set_defaults(func=_drive)
 
 
