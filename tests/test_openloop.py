@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lidarnav.eval.figures import calibration
 from lidarnav.eval.openloop import LEVELS, coverage, evaluate_open_loop, reliability, tables
 
 stats = pytest.importorskip("scipy.stats")
@@ -46,3 +47,4 @@ def test_evaluate_a_simulated_drive_and_its_cache(tmp_path):
     assert set(from_cache["auroc"]) == {"all", "blackout", "noise", "sector"}
     assert from_cache["auroc"]["blackout"] > 0.9  # a scan with no returns is told from clean ones
     assert "| cache | lane_stable |" in tables(from_cache)
+    assert calibration(from_cache, tmp_path / "calibration.png").stat().st_size > 5000

@@ -7,6 +7,8 @@
     intersection_rates  passage success per town and per maneuver, per controller, Wilson intervals
     failure_roc         how well the per-frame variance tells LiDAR-failure frames from the others:
                         the ROC curve and its AUROC per controller (frames of evidential runs)
+    calibration         of `lidarnav evaluate`'s figures (open loop, against a log's labels): the
+                        reliability diagram and the interval coverage
 
 Each takes the `results` of `lidarnav drive --json`, writes a PNG and returns its path, or None
 where the results hold nothing for it. `summary_figures` writes every one that applies.
@@ -157,6 +159,38 @@ def failure_roc(results: list[dict], out: Path) -> Path | None:
     ax.set_ylabel("true positive rate (LiDAR-failure frames)")
     ax.set_title("The predicted variance as a failure detector")
     ax.legend(fontsize=8)
+    return save_figure(fig, out)
+
+
+def calibration(result: dict, out: Path) -> Path | None:
+    """The reliability diagram of `lidarnav evaluate` figures (eval.openloop): per source and frame
+    group, the mean squared error against the mean predicted variance in bins of predicted variance
+    (calibrated on the diagonal), and the interval coverage against the nominal level."""
+    groups = [(f"{source} / {group}", f) for source, by in [*result["sources"].items(), ("all", result["all"])]
+              for group, f in by.items() if "reliability" in f]
+    if not groups:
+        return None
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4.5))
+    low, high = np.inf, 0.0
+    for name, f in groups:
+        var = np.array([b["predicted_var"] for b in f["reliability"]])
+        err = np.array([b["squared_error"] for b in f["reliability"]])
+        left.loglog(var, err, "o-", label=name)
+        levels = sorted(f["coverage"], key=float)
+        right.plot([float(p) for p in levels], [f["coverage"][p] for p in levels], "o-", label=f"{name} (ECE {f['ece']:.3f})")
+        low, high = min(low, var.min(), err.min()), max(high, var.max(), err.max())
+    left.loglog([low, high], [low, high], color="grey", lw=0.8, ls="--")
+    left.set_xlabel("predicted variance (NIG predictive, (1/m)^2)")
+    left.set_ylabel("mean squared error ((1/m)^2)")
+    left.set_title("Reliability")
+    right.plot([0, 1], [0, 1], color="grey", lw=0.8, ls="--")
+    right.set_xlabel("nominal level of the central interval")
+    right.set_ylabel("share of labels inside")
+    right.set_title("Interval coverage")
+    for ax in (left, right):
+        ax.legend(fontsize=7)
+    fig.suptitle(f"Calibration of {result['checkpoint']}")
     return save_figure(fig, out)
 
 

@@ -34,6 +34,7 @@ from lidarnav.data.drive import MANEUVERS
 from lidarnav.data.faults import SCAN_FAULT_KINDS
 from lidarnav.data.prepare import CONFIG_FILE, PrepareConfig, prepare
 from lidarnav.deploy.runtime import stored_prepare
+from lidarnav.eval.figures import calibration
 from lidarnav.files import json_safe, write_json
 from lidarnav.models.checkpoint import load_policy, resolve_checkpoint
 from lidarnav.models.evidential import epistemic_var, predictive_var
@@ -46,8 +47,8 @@ VARIANCE_BINS = 5
 
 
 def reliability(variance: np.ndarray, squared_error: np.ndarray, bins: int = VARIANCE_BINS) -> list[dict]:
-    """Bins of equal counts by predicted variance: each its frames, mean predicted variance and
-    mean squared error."""
+    """Bins of equal counts by predicted variance (over every element: frames x lookaheads): each its
+    count, mean predicted variance and mean squared error."""
     variance, squared_error = np.ravel(variance), np.ravel(squared_error)
     order = np.argsort(variance, kind="stable")
     return [{"n": int(len(part)), "predicted_var": float(variance[part].mean()), "squared_error": float(squared_error[part].mean())}
@@ -177,8 +178,8 @@ def tables(result: dict) -> str:
                   + ", ".join(f"{k} {v:.3f}" for k, v in result["auroc"].items())]
     rel = result["all"].get("lane_stable", {}).get("reliability")
     if rel:
-        lines += ["", "Reliability, lane-stable frames, all sources (bins of predicted variance):", "",
-                  "| n | predicted variance | squared error |", "|---|---|---|"]
+        lines += ["", "Reliability, lane-stable frames, all sources (bins of predicted variance over every frame "
+                  "and lookahead):", "", "| (frame, lookahead) pairs | predicted variance | squared error |", "|---|---|---|"]
         lines += [f"| {b['n']} | {b['predicted_var']:.3g} | {b['squared_error']:.3g} |" for b in rel]
     return "\n".join(lines)
 
@@ -194,6 +195,9 @@ def _command(args: argparse.Namespace) -> int:
     if args.json:
         write_json(Path(args.json), json_safe(result))
         print(f"figures: {args.json}")
+    if args.plot:
+        plot = calibration(result, Path(args.plot))
+        print(f"reliability diagram: {plot}" if plot else "no reliability diagram: the head has no variance")
     return 0
 
 
@@ -208,4 +212,5 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=16, help="frames per batch (default %(default)s)")
     p.add_argument("--threads", type=int, default=0, help="CPU threads (default: torch's)")
     p.add_argument("--json", metavar="PATH", help="also write the figures here")
+    p.add_argument("--plot", metavar="FILE.png", help="also draw the reliability diagram and interval coverage here")
     p.set_defaults(func=_command)
