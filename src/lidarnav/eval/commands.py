@@ -13,6 +13,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import tempfile
 import time
 from collections.abc import Sequence
@@ -222,7 +223,7 @@ class _Driver:
 def recording_name(sc: Scenario, controller: str, leg: int, legs: int) -> str:
     """The file of an episode's recording: its scenario, controller and (of a tour) leg, as a file name."""
     name = f"{sc.name}-{controller}" + (f"-leg{leg}" if legs > 1 else "")
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) + ".rrd"
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", name).strip("_") + ".rrd"
 
 
 _worker: _Driver | None = None
