@@ -43,6 +43,7 @@ from lidarnav.data.labels import LabelConfig, lookahead_labels
 from lidarnav.data.osm import LocalProjection, read_osm
 
 THIN_VOXEL_M = 0.4
+_CELL_OFFSET = 1 << 20  # voxel indices within +-2^20 pack into 21 bits each
 APPLICATION = "lidarnav"
 EPISODE_SIGNALS = ("curvature", "policy", "prediction", "variance", "fusion_age", "offset", "heading_error")
 
@@ -59,8 +60,11 @@ def thin(points: np.ndarray, voxel: float = THIN_VOXEL_M) -> np.ndarray:
     """One point (the first) of `points` [N, >= 3] per cubic voxel of edge `voxel` metres."""
     if len(points) == 0:
         return points
-    keys = np.floor(points[:, :3] / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    cells = np.floor(points[:, :3] / voxel).astype(np.int64) + _CELL_OFFSET
+    if (cells < 0).any() or (cells >= 2 * _CELL_OFFSET).any():
+        raise ValueError(f"points farther than {_CELL_OFFSET * voxel:g} m from the origin cannot be thinned")
+    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]  # one integer a cell: a 1-D unique is fast
+    _, first = np.unique(keys, return_index=True)
     return points[np.sort(first)]
 
 
