@@ -70,7 +70,7 @@ def one_run(args) -> dict:
 def split_run(args) -> dict:
     """The split's whole evaluation of one checkpoint, timed per suite."""
     from lidarnav.eval.closed_loop import Town
-    from lidarnav.eval.commands import DEMO_FAILURES, FUSIONS, drive_jobs, evaluate, held_scenarios
+    from lidarnav.eval.commands import DEMO_FAILURES, PAPER_FUSIONS, drive_jobs, evaluate, held_scenarios
     from lidarnav.eval.scenarios import suite_scenarios
     from lidarnav.sim.splits import split_towns, write_town
 
@@ -81,7 +81,7 @@ def split_run(args) -> dict:
     out = {"split": args.split, "checkpoint": args.checkpoint, "workers": args.workers, "suites": {}}
     for suite, scenarios in suites.items():
         kept, left_out = held_scenarios(scenarios, strict=False)
-        fusions = ("none",) if suite == "intersections" else FUSIONS
+        fusions = ("none",) if suite == "intersections" else PAPER_FUSIONS
         data = evaluate(drive_jobs(kept, [args.checkpoint], fusions, expert=True), workers=args.workers)
         policy = [r for r in data["results"] if not r["controller"].startswith("expert")]
         frames = sum(len(r["trace"]["t"]) for r in policy)

@@ -582,13 +582,13 @@ def _drive_through_faults(make_policy, runs, fusion, route=None, proj=None):
 
 
 @settings(max_examples=150, deadline=None)
-@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential"]))
+@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential", "evidential-aged"]))
 def test_any_sequence_of_sensor_faults_gives_bounded_commands_and_is_forgotten_lidar_only(runs, fusion):
     _drive_through_faults(lambda: StandIn(steer=1.0), runs, fusion)
 
 
 @settings(max_examples=150, deadline=None)
-@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential"]))
+@given(runs=FAULT_RUNS, fusion=st.sampled_from(["none", "uniform", "evidential", "evidential-aged"]))
 def test_any_sequence_of_sensor_faults_gives_bounded_commands_and_is_forgotten_navigation(straight_route, runs, fusion):
     route, proj = straight_route
     _drive_through_faults(lambda: StandIn(uses_map=True, steer=1.0), runs, fusion, route, proj)

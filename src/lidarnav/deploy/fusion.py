@@ -8,7 +8,9 @@ of the latest frame in bin b'. Fusion modes:
   none        x_0(b), the instantaneous control;
   uniform     the plain mean of X(b);
   evidential  the inverse-variance weighted mean sum(lambda_j x_j) / sum(lambda_j),
-              lambda_j = 1 / Var_j.
+              lambda_j = 1 / Var_j;
+  evidential-aged (not the paper's)  the same with lambda_j = 1 / (Var_j + q age_j), age_j the
+              distance since x_j was made (k_j spacings for the member of lookahead k_j).
 The paper's pseudo-code normalises the confidences lambda_j to sum to one and then divides the
 weighted sum by the count |X(b)| once more; that is the weighted mean shrunk by 1 / |X(b)|, not a
 weighted mean, so we implement the weighted mean itself.
@@ -26,6 +28,16 @@ fused. The buffer spans K spacings of road, and the fused command leans on predi
 half of that back (`Fused.age_m`); at low speed that is longer in time than the failures the
 fusion bridges, and the command lags the car by as much (at 5 m/s, K = 10 at 1 m: about 1 s).
 
+Algorithm 1 weighs a past prediction by the variance given when it was made, which says nothing
+of how stale it has since become: the car has corrected and turned in since, and what it must
+drive at b has moved away from what was foreseen. "evidential-aged" adds the predict step of a
+Kalman filter: the curvature needed at b is taken to wander as a random walk in distance, so a
+prediction made age_j metres back has Var_j + q age_j, q (`process_noise`, curvature variance
+per metre) the growth of the squared error with the lookahead that the head's variance does not
+show. Ages are counted in bins, as X(b) is; with q = 0, or with all members made in the current
+bin, it is the paper's weighted mean. The default q was estimated on dev-split closed-loop drives
+(`DEFAULT_PROCESS_NOISE`; `eval.staleness`).
+
 Var is the NIG's epistemic variance beta / (nu (alpha - 1)) (the paper's choice) or the
 Student-t predictive variance (option `variance`). Bins the car skips (more than one bin per
 frame) simply contribute nothing; after a reset (or at start-up) X(b) holds only what was
@@ -42,7 +54,19 @@ import numpy as np
 
 from lidarnav.models.evidential import epistemic_var, predictive_var
 
-FusionMode = Literal["none", "uniform", "evidential"]
+FusionMode = Literal["none", "uniform", "evidential", "evidential-aged"]
+FUSION_MODES = ("none", "uniform", "evidential", "evidential-aged")
+WEIGHTED_MODES = ("evidential", "evidential-aged")  # the modes that weigh by the NIG's variance
+# q of "evidential-aged", (1/m)^2 per m: eval.staleness.process_noise on 9 dev-split closed-loop
+# drives (lidar_hybrid.pt under fusion none, lane-stable on dev-0..2 without failures, 300 m x 3
+# seeds, 2.7 km, 2,500+ pairs per k): the least-squares slope over k = 0..9 of the mean squared
+# error of x_k made k m back against the curvature commanded where it aimed, less the head's mean
+# epistemic variance of x_k, against k metres. Against the curvature the car actually drove it is
+# 2.4e-6; against the expert's command at the true pose 3.3e-6. The fit is of the whole buffer:
+# the variance falls from k = 0 to 3 while the error grows, and grows past k = 5 as the error levels.
+# q depends on the policy and the road: nav_hybrid_fan.pt on the track's junction tour (lead 0.3 s,
+# fusion none) gives 2.1e-5 the same way.
+DEFAULT_PROCESS_NOISE = 3.3e-6
 VarianceKind = Literal["epistemic", "predictive"]
 _VARIANCES = {"epistemic": epistemic_var, "predictive": predictive_var}
 
@@ -58,9 +82,10 @@ class Fused:
     """The fused control for the current place.
 
     control: curvature (1/m); variance: that of the fused estimate under the chosen mode
-    (1 / sum(lambda) for evidential, mean Var / n for uniform, Var of x_0 for none; NaN without
-    variances); n: how many predictions were fused; age_m: how far back (m) the fused predictions
-    were made, their weighted mean distance (0 for none): how much the fusion lags the car.
+    (1 / sum(lambda) for evidential and evidential-aged, mean Var / n for uniform, Var of x_0 for
+    none; NaN without variances); n: how many predictions were fused; age_m: how far back (m) the
+    fused predictions were made, their weighted mean distance (0 for none): how much the fusion
+    lags the car.
     For a lead between two bins, control, variance and age are interpolated between them and n is
     the nearer one's.
     """
@@ -76,12 +101,14 @@ class EvidentialFusion:
 
     def __init__(self, lookaheads: int, spacing: float = 1.0, mode: FusionMode = "evidential",
                  variance: VarianceKind = "epistemic", min_variance: float = 1e-12,
-                 window_s: float | None = None) -> None:
+                 window_s: float | None = None, process_noise: float = DEFAULT_PROCESS_NOISE) -> None:
         if lookaheads < 1 or not spacing > 0:
             raise ValueError(f"need lookaheads >= 1 and spacing > 0, got {lookaheads}, {spacing}")
         check_window(window_s)
-        if mode not in ("none", "uniform", "evidential"):
-            raise ValueError(f"unknown fusion mode {mode!r}")
+        if mode not in FUSION_MODES:
+            raise ValueError(f"unknown fusion mode {mode!r}; choose from {FUSION_MODES}")
+        if not (math.isfinite(process_noise) and process_noise >= 0):
+            raise ValueError(f"the process noise must be finite and >= 0 (1/m)^2 per m, got {process_noise}")
         if variance not in _VARIANCES:
             raise ValueError(f"unknown variance {variance!r}; choose from {sorted(_VARIANCES)}")
         self.lookaheads = lookaheads
@@ -90,6 +117,7 @@ class EvidentialFusion:
         self.variance = variance
         self.min_variance = min_variance  # keeps lambda finite for a (numerically) certain head
         self.window_s = window_s
+        self.process_noise = process_noise  # used by "evidential-aged" only
         self.reset()
 
     def reset(self) -> None:
@@ -123,8 +151,8 @@ class EvidentialFusion:
         if not 0.0 <= ahead <= (self.lookaheads - 1) * self.spacing:
             raise ValueError(f"ahead must be within the lookaheads, 0 to {(self.lookaheads - 1) * self.spacing} m, got {ahead}")
         if nig is None:
-            if self.mode == "evidential":
-                raise ValueError("evidential fusion needs the NIG outputs")
+            if self.mode in WEIGHTED_MODES:
+                raise ValueError(f"{self.mode} fusion needs the NIG outputs")
             var = np.full(self.lookaheads, np.nan)
         else:
             _, nu, alpha, beta = (np.asarray(a, dtype=np.float64) for a in nig)
@@ -177,7 +205,10 @@ class EvidentialFusion:
             return Fused(float(xs[0]), float(vs[0]), 1, float(ages[0]))
         if self.mode == "uniform":
             return Fused(float(xs.mean()), float(vs.mean() / len(xs)), len(xs), float(ages.mean()))
-        lam = 1.0 / np.maximum(vs, self.min_variance)  # an infinite variance gives lambda = 0
+        vs = np.maximum(vs, self.min_variance)
+        if self.mode == "evidential-aged":
+            vs = vs + self.process_noise * ages  # the predict step: staler, less sure
+        lam = 1.0 / vs  # an infinite variance gives lambda = 0
         total = lam.sum()
         if not total > 0:  # every member infinitely unsure: no preference among them
             return Fused(float(xs.mean()), math.inf, len(xs), float(ages.mean()))

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from lidarnav.deploy.fusion import check_window
+from lidarnav.deploy.fusion import FUSION_MODES, WEIGHTED_MODES, check_window
 from lidarnav.deploy.runtime import Runtime, stored_prepare
 from lidarnav.eval import metrics
 from lidarnav.eval.closed_loop import (Episode, ExpertReference, PolicyController, Shadow, Town, episode_metrics,
@@ -41,7 +41,8 @@ from lidarnav.sim.lidar import LidarConfig
 from lidarnav.sim.splits import OSM_DIR_ENV, REAL_TOWNS, SPLITS, split_towns
 from lidarnav.sim.sensors import GPS_SIGMA_M
 
-FUSIONS = ("none", "uniform", "evidential")
+FUSIONS = FUSION_MODES
+PAPER_FUSIONS = ("none", "uniform", "evidential")  # the paper's three: what drive and demo compare unless told
 JOURNAL_SUFFIX = ".partial.jsonl"
 # what `lidarnav demo` drives unless told: a role of the shipped checkpoints' index
 # (models.checkpoint.resolve_checkpoint; an installed copy of the package has none)
@@ -164,7 +165,7 @@ def drive_jobs(scenarios: Sequence[Scenario], checkpoints: Sequence[str], fusion
         policy, _ = load_policy(ckpt)
         routes = (True, False) if without_route and policy.uses_map else (True,)
         for fusion in fusions:
-            if fusion == "evidential" and getattr(policy.config, "head", "hybrid") != "hybrid":
+            if fusion in WEIGHTED_MODES and getattr(policy.config, "head", "hybrid") != "hybrid":
                 continue  # a deterministic head has no variance to weight by
             controllers += [dict(checkpoint=str(ckpt), name=name, fusion=fusion, show_route=show,
                                  skip_repeated=skip_repeated, lead_s=lead_s, localise=localise,
@@ -433,7 +434,7 @@ def _demo(args: argparse.Namespace) -> int:
                 f"drives; train one (`lidarnav train`) or pass --checkpoint.")
         print(note)
     scenarios = list(suite_scenarios("lane", 1, DEMO_FAILURES, args.lane_m))
-    data = evaluate(drive_jobs(scenarios, checkpoints, FUSIONS, expert=True), workers=args.workers)
+    data = evaluate(drive_jobs(scenarios, checkpoints, PAPER_FUSIONS, expert=True), workers=args.workers)
     data["note"] = note + (f" Lane-stable, {args.lane_m:g} m on dev town 0, a LiDAR blackout (no returns) of "
                            f"{DEMO_FAILURES.frames} frames every {DEMO_FAILURES.every_m:g} m.")
     print(suite_tables(data["results"]))
@@ -482,7 +483,9 @@ def add_drive(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", choices=tuple(SPLITS), default=None,
                    help="drive every town of the split: dev (where models and settings are chosen) or test "
                         "(held out, only reported): " + "; ".join(f"{k}: {' '.join(v)}" for k, v in SPLITS.items()))
-    p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(FUSIONS))
+    p.add_argument("--fusion", nargs="+", choices=FUSIONS, default=list(PAPER_FUSIONS),
+                   help="fusion modes to drive each checkpoint with (deploy.fusion: evidential is the paper's "
+                        "Algorithm 1, evidential-aged adds a process noise per metre of age; default: %(default)s)")
     p.add_argument("--failures", nargs="+", choices=("every50m", "none"), default=["every50m"])
     p.add_argument("--failure-frames", type=int, default=FaultConfig.frames, metavar="N",
                    help="frames each LiDAR failure lasts (default %(default)s)")
