@@ -76,9 +76,10 @@ def test_real_kitti_oxts_poses_survive_the_bag(tmp_path):
     with AnyReader([bag]) as reader:
         assert sorted(reader.topics) == ["/gps/fix", "/imu/data", "/odom"]
         fix = _read_topic(reader, "/gps/fix", {"lat": lambda m: m.latitude, "lon": lambda m: m.longitude,
-                                               "alt": lambda m: m.altitude})
+                                               "alt": lambda m: m.altitude}, bag)
         odom = _read_topic(reader, "/odom", {**{q: (lambda m, q=q: getattr(m.pose.pose.orientation, q)) for q in "xyzw"},
-                                             "vf": lambda m: m.twist.twist.linear.x, "wu": lambda m: m.twist.twist.angular.z})
+                                             "vf": lambda m: m.twist.twist.linear.x, "wu": lambda m: m.twist.twist.angular.z},
+                            bag)
     oxts = drive.oxts
     assert len(fix["t"]) == len(drive) == 108
     np.testing.assert_allclose(fix["t"] * 1e-9, drive.oxts_timestamps, atol=1e-6)

@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from lidarnav.data.drive import Drive, DriveError
 from lidarnav.data.osm import LocalProjection
-from lidarnav.data.rosbag import BagTopics
+from lidarnav.data.rosbag import BagTopics, add_topic_arguments, topics_of
 
 _FLOAT32 = 7  # sensor_msgs/PointField datatype code
 
@@ -151,9 +151,8 @@ def drive_to_bag(drive: str | os.PathLike, out: str | os.PathLike, topics: BagTo
 
 
 def _command(args: argparse.Namespace) -> int:
-    topics = BagTopics(points=args.points, imu=args.imu or None, gps=args.gps or None, odometry=args.odometry or None)
     try:
-        out = drive_to_bag(args.drive, args.out, topics)
+        out = drive_to_bag(args.drive, args.out, topics_of(args))
     except (DriveError, FileExistsError) as e:
         raise SystemExit(f"lidarnav drive2bag: error: {e}") from None
     print(f"wrote {out} (ROS 2, MCAP)")
@@ -165,9 +164,5 @@ def add_drive2bag(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("drive2bag", help="write a drive as a ROS 2 bag (MCAP), the inverse of bag2drive")
     p.add_argument("drive", metavar="DRIVE", help="a drive folder (KITTI raw layout)")
     p.add_argument("--out", required=True, metavar="BAG", help="bag folder to create")
-    defaults = BagTopics()
-    p.add_argument("--points", default=defaults.points, help="sensor_msgs/PointCloud2 topic (default %(default)s)")
-    p.add_argument("--imu", default=defaults.imu, help="sensor_msgs/Imu topic, '' for none (default %(default)s)")
-    p.add_argument("--gps", default=defaults.gps, help="sensor_msgs/NavSatFix topic, '' for none (default %(default)s)")
-    p.add_argument("--odometry", default=defaults.odometry, help="nav_msgs/Odometry topic, '' for none (default %(default)s)")
+    add_topic_arguments(p)
     p.set_defaults(func=_command)

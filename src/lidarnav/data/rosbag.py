@@ -217,8 +217,7 @@ def bag_to_drive(
 
 
 def _bag_command(args: argparse.Namespace) -> int:
-    topics = BagTopics(points=args.points, imu=args.imu or None, gps=args.gps or None, odometry=args.odometry or None)
-    drive = bag_to_drive(args.bag, args.out, topics, args.intensity_scale)
+    drive = bag_to_drive(args.bag, args.out, topics_of(args), args.intensity_scale)
     print(f"{len(drive)} frames written to {drive.path}")
     if args.osm:
         from lidarnav.data.mapmatch import complete_drive
@@ -230,16 +229,26 @@ def _bag_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_bag(sub: argparse._SubParsersAction) -> None:
-    """The `lidarnav bag2drive` sub-command."""
-    p = sub.add_parser("bag2drive", help="convert a ROS 1 or ROS 2 bag to a drive (KITTI raw layout)")
-    p.add_argument("bag", help="a ROS 1 .bag file or a ROS 2 bag folder")
-    p.add_argument("--out", required=True, metavar="DRIVE", help="drive folder to create")
+def add_topic_arguments(p: argparse.ArgumentParser) -> None:
+    """The topic options of bag2drive and drive2bag (`topics_of` reads them back)."""
     defaults = BagTopics()
     p.add_argument("--points", default=defaults.points, help="sensor_msgs/PointCloud2 topic (default %(default)s)")
     p.add_argument("--imu", default=defaults.imu, help="sensor_msgs/Imu topic, '' for none (default %(default)s)")
     p.add_argument("--gps", default=defaults.gps, help="sensor_msgs/NavSatFix topic, '' for none (default %(default)s)")
     p.add_argument("--odometry", default=defaults.odometry, help="nav_msgs/Odometry topic, '' for none (default %(default)s)")
+
+
+def topics_of(args: argparse.Namespace) -> BagTopics:
+    """The BagTopics of parsed `add_topic_arguments` options ('' for none)."""
+    return BagTopics(points=args.points, imu=args.imu or None, gps=args.gps or None, odometry=args.odometry or None)
+
+
+def add_bag(sub: argparse._SubParsersAction) -> None:
+    """The `lidarnav bag2drive` sub-command."""
+    p = sub.add_parser("bag2drive", help="convert a ROS 1 or ROS 2 bag to a drive (KITTI raw layout)")
+    p.add_argument("bag", help="a ROS 1 .bag file or a ROS 2 bag folder")
+    p.add_argument("--out", required=True, metavar="DRIVE", help="drive folder to create")
+    add_topic_arguments(p)
     p.add_argument("--intensity-scale", type=float, default=1.0, help="divide intensities by this (255 for 0..255 drivers)")
     p.add_argument("--osm", metavar="EXTRACT",
                    help="an OSM extract (.osm, .osm.gz, .osm.bz2, .osm.pbf) to give the drive a map.osm (the "
