@@ -18,6 +18,7 @@ from lidarnav.eval.closed_loop import (ExpertReference, LoopConfig, PolicyContro
 from lidarnav.eval import metrics  # noqa: E402
 from lidarnav.eval.commands import episode_record  # noqa: E402
 from lidarnav.eval.report import write_report  # noqa: E402
+from lidarnav.eval.staleness import traces  # noqa: E402
 from lidarnav.eval.scenarios import Scenario, junction_tour, straightest_start  # noqa: E402
 from lidarnav.files import json_safe  # noqa: E402
 from lidarnav.models import nig_from_raw  # noqa: E402
@@ -169,6 +170,10 @@ def test_runtime_drives_through_blackouts_and_the_report_is_written(town, path, 
     sc = Scenario("lane", "lane-test", "tiny", 1, loop, distance_m=30.0)
     data = {"results": [episode_record(sc, ep, "evidential")],
             "towns": {"tiny": [r.xy.tolist() for r in town.network.roads]}}
+    trace = data["results"][0]["trace"]
+    assert np.shape(trace["predictions"]) == np.shape(trace["variances"]) == (len(ep.t), 5)
+    assert [row[0] for row in trace["predictions"]] == trace["prediction"]
+    assert [k.n > 0 for k in traces(data)] == [True] * 5  # every lookahead paired with where it aimed
     md = write_report(data, tmp_path / "report")
     text = md.read_text()
     assert "stand-in" in text and "interventions / km" in text and "![lane](lane.png)" in text

@@ -55,9 +55,10 @@ def test_frames_without_variance_give_no_pairs():
 
 
 def test_traces_of_drive_results_split_at_takeovers():
-    trace = {"t": [0.0, 0.1, 0.2, 0.3], "distance": D, "curvature": KAPPA, "prediction": X, "variance": VAR}
+    trace = {"t": [0.0, 0.1, 0.2, 0.3], "distance": D, "curvature": KAPPA, "prediction": [row[0] for row in X],
+             "variance": [row[0] for row in VAR], "predictions": X, "variances": VAR}
     expert = {"t": [0.0], "distance": [0.0], "curvature": [0.0], "prediction": [float("nan")],
-              "variance": [float("nan")]}
+              "variance": [float("nan")], "predictions": [[]], "variances": [[]]}
     results = {"results": [{"trace": trace, "interventions": [[0.2, 2.0, 0.0, 0.0]]},
                            {"trace": expert, "interventions": []}]}
     k0, k1 = traces(results)

@@ -41,6 +41,7 @@ from lidarnav.sim.vehicle import Vehicle, VehicleParams, VehicleState
 from lidarnav.sim.world import World, build_world
 
 NO_RETURNS = np.zeros((0, 4), dtype=np.float32)  # the scan handed to a controller that reads none
+NO_LOOKAHEADS = np.zeros(0)  # the per-lookahead trace of a controller without a policy (the reference)
 REFERENCE_LOOKAHEAD_M = 6.0  # the expert reference's shortest pursuit lookahead (ExpertReference)
 
 
@@ -236,7 +237,8 @@ class _Trace:
     """The observer whose rows make the Episode: one value per frame of each trace field."""
 
     FIELDS = ("t", "x", "y", "s", "offset", "heading_error", "distance", "curvature", "policy", "prediction",
-              "variance", "fusion_age", "latency", "fault", "degraded", "failed")
+              "variance", "fusion_age", "latency", "fault", "degraded", "failed", "predictions", "variances")
+    PER_FRAME = ("fault", "degraded", "failed", "predictions", "variances")  # kept as lists, not one array
 
     def __init__(self) -> None:
         self.rows: dict[str, list] = {k: [] for k in self.FIELDS}
@@ -252,7 +254,9 @@ class _Trace:
                            ("fusion_age", info.fusion_age_m if info else math.nan),
                            ("latency", info.latency_s if info else step.latency), ("fault", step.fault),
                            ("degraded", "+".join(dict.fromkeys(info.inputs)) if info else ""),
-                           ("failed", "+".join(info.failed) if info else "")):
+                           ("failed", "+".join(info.failed) if info else ""),
+                           ("predictions", info.prediction if info else NO_LOOKAHEADS),
+                           ("variances", info.variance if info else NO_LOOKAHEADS)):
             self.rows[key].append(value)
 
 
@@ -294,6 +298,8 @@ class Episode:
     junctions: list[tuple[float, float, int]] = field(default_factory=list)  # (s, turn, node)
     degraded: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
+    predictions: list[np.ndarray] = field(default_factory=list)  # [F] of [K]: every lookahead's x_k ([0] for the reference)
+    variances: list[np.ndarray] = field(default_factory=list)  # [F] of [K]: their variances (NaN without a NIG head)
 
     @property
     def distance_m(self) -> float:
@@ -387,10 +393,11 @@ def run_episode(town: Town, path: LanePath, controller: Controller, seed: int,
         car.step(kappa, speed)
     wall = time.perf_counter() - wall
     rows = trace.rows
-    arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k not in ("fault", "degraded", "failed")}
+    arrays = {k: np.asarray(v, dtype=float) for k, v in rows.items() if k not in _Trace.PER_FRAME}
     junctions = [(j.s, j.turn, j.node) for j in path.junctions if start_s <= j.s <= progress]
     episode = Episode(controller.label, fault=rows["fault"], interventions=interventions, wall_s=wall,
-                      junctions=junctions, degraded=rows["degraded"], failed=rows["failed"], **arrays)
+                      junctions=junctions, degraded=rows["degraded"], failed=rows["failed"],
+                      predictions=rows["predictions"], variances=rows["variances"], **arrays)
     for observer in observers:
         observer.end(episode)
     return episode

@@ -62,7 +62,9 @@ def episode_record(sc: Scenario, ep: Episode, fusion: str, shadow: bool = False,
         "trace": {k: np.round(getattr(ep, k), 6).tolist()
                   for k in ("t", "x", "y", "s", "distance", "curvature", "policy", "prediction", "variance", "fusion_age",
                            "offset", "heading_error")}
-        | {"fault": [bool(f) for f in ep.fault]},
+        | {"fault": [bool(f) for f in ep.fault],
+           "predictions": [np.round(p, 6).tolist() for p in ep.predictions],
+           "variances": [np.round(v, 9).tolist() for v in ep.variances]},
     }
     if sc.suite == "recovery":
         rec["direction"] = "ccw" if sc.rotation > 0 else "cw"

@@ -1,4 +1,4 @@
-"""How stale a past prediction is by the time the car gets there, per lookahead (issue 38).
+"""How stale a past prediction is by the time the car gets there, per lookahead.
 
 Fusion (`deploy.fusion`, Algorithm 1) commands at distance d a mix of the x_k made k lookahead
 spacings back, each weighted by the variance the head gave when it made it. Whether that is
@@ -23,10 +23,10 @@ i.e. the growth of the squared error that the variance does not account for.
 
 Frames pair only within a segment (`segment` ids: an episode, the stretch between two safety
 driver takeovers), whose distances must not decrease. `python -m lidarnav.eval.staleness
-RESULTS.json [KEY]` prints the tables for the episodes of results in the form of `lidarnav drive
---json` whose traces hold all K predictions and variances per frame (the closed loop's own trace
-keeps x_0 only, so such a trace is recorded beside it), the target being the trace column KEY
-(default "curvature", the command the car drove).
+RESULTS.json [KEY]` prints the tables for the policies' episodes of `lidarnav drive --json`
+results (their traces hold all K predictions and variances per frame, `predictions` and
+`variances`), the target being the trace column KEY (default "curvature", the command the car
+drove).
 """
 
 from __future__ import annotations
@@ -145,26 +145,26 @@ def format_tables(tables: list[Lookahead]) -> str:
 
 
 def traces(results: dict, key: str = "curvature", spacing: float = 1.0, **kwargs) -> list[Lookahead]:
-    """The tables over all episodes of results in the form of `lidarnav drive --json` whose traces
-    hold (N, K) predictions and variances, the target the trace column `key`; one segment per
-    episode and takeover (the safety driver moves the car)."""
+    """The tables over all episodes of `lidarnav drive --json` results, from their traces' (N, K)
+    `predictions` and `variances` (every lookahead), the target the trace column `key`; one
+    segment per episode and takeover (the safety driver moves the car)."""
     columns = {name: [] for name in ("distance", "prediction", "variance", "target", "segment")}
     for i, rec in enumerate(results["results"]):
         trace = rec["trace"]
-        prediction = np.asarray(trace["prediction"], dtype=np.float64)
-        if prediction.ndim != 2:
-            continue  # x_0 only (or the expert's NaN): nothing to pair across lookaheads
+        prediction = np.asarray(trace.get("predictions", trace["prediction"]), dtype=np.float64)
+        if prediction.ndim != 2 or prediction.shape[1] == 0:
+            continue  # x_0 only (or the expert's): nothing to pair across lookaheads
         if key not in trace:
             raise ValueError(f"the traces have no column {key!r}; they have {sorted(trace)}")
         takeovers = np.sort([iv[0] for iv in rec["interventions"]])
         columns["distance"].append(np.asarray(trace["distance"], dtype=np.float64))
         columns["prediction"].append(prediction)
-        columns["variance"].append(np.asarray(trace["variance"], dtype=np.float64))
+        columns["variance"].append(np.asarray(trace.get("variances", trace["variance"]), dtype=np.float64))
         columns["target"].append(np.asarray(trace[key], dtype=np.float64))
         columns["segment"].append(i * 10_000 + np.searchsorted(takeovers, trace["t"], side="right"))
     if not columns["distance"]:
-        raise ValueError("no episode's trace holds all K predictions per frame (the closed loop's own "
-                         "trace, eval.closed_loop.Episode, keeps x_0 and its variance only)")
+        raise ValueError("no episode's trace holds all K predictions per frame (results of a policy "
+                         "driven by lidarnav drive do; the reference's do not)")
     merged = {name: np.concatenate(parts) for name, parts in columns.items()}
     return staleness(merged["distance"], merged["prediction"], merged["variance"], merged["target"],
                      spacing, merged["segment"], **kwargs)
