@@ -65,6 +65,7 @@ class Unit:
     inputs: list[Unit] = field(default_factory=list)
     resumable: bool = True  # its command picks up an interrupted run
     extra: list[str] = field(default_factory=list)  # arguments that change how, not what (--workers)
+    content: list[str] = field(default_factory=list)  # digests of files the command names (a config file)
     digest: str = ""
     state: str = "run"  # kept, resume or run
     reason: str = ""
@@ -79,8 +80,13 @@ class Work:
     def __truediv__(self, part: str) -> Path:
         return self.root / part
 
-    def settings(self, unit: Unit) -> list[str]:
+    def command(self, unit: Unit) -> list[str]:
+        """A unit's command with DIR written as $WORK."""
         return [arg.replace(str(self.root), "$WORK") for arg in unit.argv]
+
+    def settings(self, unit: Unit) -> list[str]:
+        """What a unit's digest covers: its command, and the content of files it names."""
+        return self.command(unit) + unit.content
 
     def stamp_path(self, unit: Unit) -> Path:
         return self.root / "stamps" / unit.stage / f"{unit.name}.json"
@@ -110,7 +116,8 @@ def plan(recipe: Recipe, work: Work, workers: int = 1) -> dict[str, list[Unit]]:
     settings = {}  # each distinct prepare setting: the folder of its caches
     for model in recipe.models:
         settings.setdefault(model.prepare, "caches" if not settings else f"caches-{model.name}")
-    caches: dict[tuple, dict[str, list[str]]] = {key: {"train": [], "val": []} for key in settings}
+    caches: dict[tuple, dict[str, list[Unit]]] = {key: {"train": [], "val": []} for key in settings}
+    made: dict[tuple, list[Unit]] = {key: [] for key in settings}  # each setting's caches, in drive order
     for drive in recipe.drives:
         sim = Unit("simulate", drive.name, ["simulate", "--town", drive.town, *drive.args, "--out", str(work / f"drives/{drive.name}")],
                    [work / f"drives/{drive.name}"], resumable=False)
@@ -118,18 +125,18 @@ def plan(recipe: Recipe, work: Work, workers: int = 1) -> dict[str, list[Unit]]:
         for key, folder in settings.items():
             out = work / f"{folder}/{drive.name}"
             suffix = "" if folder == "caches" else f"@{folder.removeprefix('caches-')}"
-            units["prepare"].append(Unit("prepare", drive.name + suffix, ["prepare", str(sim.outputs[0]), *key, "--out", str(out)],
-                                         [out], [sim]))
-            caches[key][drive.role].append(str(out))
+            prep = Unit("prepare", drive.name + suffix, ["prepare", str(sim.outputs[0]), *key, "--out", str(out)], [out], [sim])
+            units["prepare"].append(prep)
+            caches[key][drive.role].append(prep)
+            made[key].append(prep)
     trained = {}
     for model in recipe.models:
-        config = model.config
-        argv = ["train", "--config", config, "--data", *caches[model.prepare]["train"], "--val", *caches[model.prepare]["val"],
+        data, val = ([str(u.outputs[0]) for u in caches[model.prepare][role]] for role in ("train", "val"))
+        argv = ["train", "--config", model.config, "--data", *data, "--val", *val,
                 "--out", str(work / f"runs/{model.name}")] + (["--set", *model.overrides] if model.overrides else [])
-        if config not in PRESETS:  # a settings file: its content is part of the settings, not passed on
-            argv += ["#", file_sha256(config)]
         trained[model.name] = Unit("train", model.name, argv, [work / f"runs/{model.name}", work / f"models/{model.name}.pt"],
-                                   [u for u in units["prepare"] if u.outputs[0].parent.name == settings[model.prepare]])
+                                   made[model.prepare],
+                                   content=[] if model.config in PRESETS else [file_sha256(model.config)])
         units["train"].append(trained[model.name])
     for ev in recipe.evaluations:
         checkpoints = [part for m in ev.models for part in ("--checkpoint", str(work / f"models/{m}.pt"))]
@@ -197,7 +204,7 @@ def _run(unit: Unit, work: Work) -> float:
     for path in unit.outputs:
         path.parent.mkdir(parents=True, exist_ok=True)
     work.write_stamp(unit, state="running")
-    argv = unit.argv[:unit.argv.index("#")] if "#" in unit.argv else unit.argv
+    argv = unit.argv
     log = work.log_path(unit)
     log.parent.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -296,7 +303,7 @@ def write_recipe_report(recipe: Recipe, units: dict[str, list[Unit]], work: Work
     for unit, ev in zip(units["evaluate"], recipe.evaluations):
         data = json.loads(unit.outputs[0].read_text())
         folder = write_report(data, work / f"report/{ev.name}")
-        lines += ["", f"## {ev.name}", "", f"`lidarnav {shlex.join(work.settings(unit))}`; its report with the "
+        lines += ["", f"## {ev.name}", "", f"`lidarnav {shlex.join(work.command(unit))}`; its report with the "
                   f"plots: `report/{ev.name}/{folder.name}`.", "", suite_tables(data["results"])]
     out = work / "REPORT.md"
     write_json(work / "timings.json", {"stages": times, "last_run_wall_s": walls})
@@ -317,7 +324,7 @@ def reproduce(recipe: Recipe, work: Work, workers: int = 1, rerun: str | None = 
         print(f"{stage}: {len(units[stage]) - len(todo)} of {len(units[stage])} kept"
               + (f", {len(todo)} to run" if todo else ""))
         for unit in todo:
-            print(f"  {unit.name}: {unit.state} ({unit.reason})" + (f"\n    lidarnav {shlex.join(work.settings(unit))}" if dry_run and stage != "report" else ""))
+            print(f"  {unit.name}: {unit.state} ({unit.reason})" + (f"\n    lidarnav {shlex.join(work.command(unit))}" if dry_run and stage != "report" else ""))
     if dry_run:
         return units
     if workers > 1 and "OMP_NUM_THREADS" not in os.environ:
