@@ -11,8 +11,8 @@ import pytest
 pytest.importorskip("rosbags")
 
 from lidarnav.data.drive import Drive, DriveWriter, OXTS_DTYPE  # noqa: E402
-from lidarnav.data.drive2bag import rpy_to_quaternion, drive_to_bag  # noqa: E402
-from lidarnav.data.rosbag import _quat_to_rpy, bag_to_drive  # noqa: E402
+from lidarnav.data.drive2bag import drive_to_bag  # noqa: E402
+from lidarnav.data.rosbag import _quat_to_rpy, bag_to_drive, rpy_to_quaternion  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti_raw_2011_09_26" / "2011_09_26_drive_0001_sync"
 # what a bag carries of an OXTS record and so comes back (the module docstring of data.drive2bag)

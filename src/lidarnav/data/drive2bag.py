@@ -32,16 +32,9 @@ from tqdm import tqdm
 
 from lidarnav.data.drive import Drive, DriveError
 from lidarnav.data.osm import LocalProjection
-from lidarnav.data.rosbag import BagTopics, add_topic_arguments, topics_of
+from lidarnav.data.rosbag import BagTopics, add_topic_arguments, rpy_to_quaternion, topics_of
 
 _FLOAT32 = 7  # sensor_msgs/PointField datatype code
-
-
-def rpy_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of the rotation yaw about z, then pitch about y, then roll about x (ZYX)."""
-    cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (np.cos, np.sin))
-    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
-            cr * cp * cy + sr * sp * sy)
 
 
 class _Messages:

@@ -112,6 +112,13 @@ def _skip(bag: Path, topic: str, number: int, t: int, reason: object) -> None:
     log.warning("%s: skipping message %d on %s (bag time %d ns): %s", bag, number, topic, t, reason)
 
 
+def rpy_to_quaternion(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of the rotation yaw about z, then pitch about y, then roll about x (ZYX)."""
+    cr, sr, cp, sp, cy, sy = (f(a / 2) for a in (roll, pitch, yaw) for f in (np.cos, np.sin))
+    return (sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
+            cr * cp * cy + sr * sp * sy)
+
+
 def _read_topic(reader: object, topic: str | None, fields: dict, bag: Path) -> dict[str, np.ndarray] | None:
     """Time series of one topic: {'t': ns, name: values} with `fields` name -> getter(msg);
     messages that cannot be read are skipped (`_skip`)."""

@@ -38,7 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lidarnav.data.drive import Drive, DriveError
-from lidarnav.data.drive2bag import rpy_to_quaternion
+from lidarnav.data.rosbag import rpy_to_quaternion
 from lidarnav.data.labels import LabelConfig, lookahead_labels
 from lidarnav.data.osm import LocalProjection, read_osm
 
